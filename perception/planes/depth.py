@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from perception.camera import PinholeCamera, StereoRig
+from perception.errors import InputError
 from perception.planes.options import DepthImageOptions, SgbmOptions
 
 F32 = NDArray[np.float32]
@@ -54,17 +55,39 @@ class DepthObservation:
 
 
 class StereoDepth:
-    """SGBM on the rectified grey pair, at ``options.scale`` of the stereo resolution."""
+    """SGBM on the rectified grey pair, at ``options.scale`` of the stereo resolution.
+
+    OpenCV's SGBM needs images wider than its disparity range (narrower ones fail an
+    assertion, and at exactly one pixel less it crashes the process: measured with
+    OpenCV 5.1), so the working resolution adapts to small images: when the scaled width
+    cannot hold ``num_disparities`` plus a block, SGBM runs at full resolution, and if that
+    is still too narrow, with the largest multiple of 16 disparities that fits (a 64 x 48
+    pair: full resolution, 32 disparities, i.e. depths down to ~5 cm). Below 16 disparities
+    plus a block there is no stereo depth: ``observe`` raises ``InputError``.
+    """
 
     def __init__(self, rig: StereoRig, options: SgbmOptions) -> None:
         self.rig = rig
         self.options = options
-        w = max(16, round(rig.left.width * options.scale))
-        h = max(16, round(rig.left.height * options.scale))
-        self.cam = rig.left.scaled(w, h)
         bs = options.block_size
+        full_w, full_h = rig.left.width, rig.left.height
+        w = max(16, round(full_w * options.scale))
+        h = max(16, round(full_h * options.scale))
+        num = options.num_disparities
+        if w < num + bs + 1 or w > full_w:
+            w, h = full_w, full_h
+        # Largest multiple of 16 (at most the configured range) that leaves room for a block.
+        num = min(num, 16 * ((w - bs - 1) // 16))
+        #: Why stereo depth is impossible at this size (None: it is possible).
+        self.unusable: str | None = None
+        if num < 16:
+            self.unusable = (f"{full_w}x{full_h} stereo images are too narrow for SGBM (at least "
+                             f"{16 + bs + 1} pixels wide with block_size {bs})")
+            num = 16
+        self.num_disparities = num
+        self.cam = rig.left.scaled(w, h)
         self._sgbm = cv2.StereoSGBM_create(
-            minDisparity=0, numDisparities=options.num_disparities, blockSize=bs,
+            minDisparity=0, numDisparities=num, blockSize=bs,
             P1=8 * bs * bs, P2=32 * bs * bs, disp12MaxDiff=options.disp12_max_diff,
             uniquenessRatio=options.uniqueness_ratio, speckleWindowSize=options.speckle_window,
             speckleRange=options.speckle_range, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
@@ -77,11 +100,17 @@ class StereoDepth:
     def observe(self, left: NDArray[np.uint8], right: NDArray[np.uint8],
                 world_from_body: F64) -> DepthObservation:
         """Inverse depth in the (scaled) left camera from one rectified pair."""
+        if self.unusable is not None:
+            raise InputError(f"stereo.left: {self.unusable}")
         size = (self.cam.width, self.cam.height)
         if size != (left.shape[1], left.shape[0]):
             left = cv2.resize(left, size, interpolation=cv2.INTER_AREA)
             right = cv2.resize(right, size, interpolation=cv2.INTER_AREA)
-        disp16 = self._sgbm.compute(left, right)  # int16, 1/16 px; invalid < 0
+        try:
+            disp16 = self._sgbm.compute(left, right)  # int16, 1/16 px; invalid < 0
+        except cv2.error as e:  # sizes are checked above: this is a safety net
+            raise InputError(f"stereo: SGBM failed on {left.shape[1]}x{left.shape[0]} images: "
+                             f"{str(e).strip().splitlines()[-1]}") from e
         disp16 = np.maximum(disp16, 0).astype(np.uint16)
         if self.options.median_filter:
             # A 3x3 median removes SGBM's isolated outliers; holes (0) stay holes.
@@ -150,6 +179,8 @@ def depth_image_observation(depth: NDArray, cam: PinholeCamera, world_from_cam: 
     subsampled to about ``options.scale``."""
     z = np.asarray(depth, dtype=np.float32)
     step = max(1, round(1.0 / options.scale))
+    if step > 1 and min(z.shape[:2]) <= step // 2:
+        step = 1  # too small to subsample (a 1-pixel image keeps its pixel)
     if step > 1:
         # Every step-th pixel (from the middle of each block), with the camera that sees
         # exactly those pixels: no mixing across depth edges, no half-pixel shift.

@@ -37,7 +37,7 @@ from perception.planes.options import PlanesOptions
 from perception.planes.oracle import OraclePlaneDetector
 from perception.planes.rectify import ImagePyramid, WallGrid, WallRectifier, world_from_plane
 from perception.planes.track import PlaneTracker
-from perception.planes.validate import check_color, check_pose
+from perception.planes.validate import check_color, check_detections, check_pose, check_stereo
 from perception.types import ColorFrame, PlanePatch, PoseEstimate, SensorPacket, StereoFrame
 
 F32 = NDArray[np.float32]
@@ -125,6 +125,10 @@ class PlanesFrontend:
         if self._last_t is not None and not t > self._last_t:
             raise InputError(f"color.t: frames must arrive in time order; got t={t} after "
                              f"t={self._last_t}")
+        if stereo is not None:
+            # Checked whenever given (not only when the detector uses it): a pair that does
+            # not fit the rig means the rig or the stream is wrong.
+            check_stereo(stereo, self.rig.left)
         if stereo is not None and abs(stereo.t - t) > self.options.max_sync_s:
             raise InputError(f"stereo.t: {stereo.t} is {abs(stereo.t - t):.3f} s from the "
                              f"colour frame's t={t} (max_sync_s={self.options.max_sync_s})")
@@ -145,6 +149,7 @@ class PlanesFrontend:
         if set_priors is not None:
             set_priors([(tr.normal, tr.offset) for tr in self.tracker.live(t)])
         detections = self.detector.detect(color, stereo, pose)
+        check_detections(detections, self.color)
         flags.extend(self.detector.last_flags)
         world_from_color = np.asarray(pose.world_from_body, float) @ self.rig.body_from_color
         healthy = bool(pose.healthy)

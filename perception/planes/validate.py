@@ -2,11 +2,19 @@
 
 from __future__ import annotations
 
+import numbers
+
 import numpy as np
 
 from perception.camera import PinholeCamera
 from perception.errors import InputError
 from perception.types import ColorFrame, PoseEstimate, StereoFrame
+
+
+def check_time(field: str, t: object) -> None:
+    """Raise InputError unless ``t`` is a finite real number of seconds."""
+    if isinstance(t, bool) or not isinstance(t, numbers.Real) or not np.isfinite(float(t)):
+        raise InputError(f"{field}: must be a finite time in seconds, got {t!r}")
 
 
 def check_color(frame: ColorFrame, cam: PinholeCamera) -> None:
@@ -20,8 +28,7 @@ def check_color(frame: ColorFrame, cam: PinholeCamera) -> None:
     if img.shape[:2] != (cam.height, cam.width):
         raise InputError(f"color.image: size {img.shape[1]}x{img.shape[0]} does not match the "
                          f"colour camera's {cam.width}x{cam.height}")
-    if not np.isfinite(frame.t):
-        raise InputError(f"color.t: must be finite, got {frame.t}")
+    check_time("color.t", frame.t)
     if frame.depth is not None:
         d = np.asarray(frame.depth)
         if d.shape != (cam.height, cam.width):
@@ -37,6 +44,9 @@ def check_color(frame: ColorFrame, cam: PinholeCamera) -> None:
 
 def check_stereo(stereo: StereoFrame, cam: PinholeCamera) -> None:
     """Raise InputError unless ``stereo`` is a grey uint8 pair of ``cam``'s size."""
+    if not isinstance(stereo, StereoFrame):
+        raise InputError(f"stereo: expected a StereoFrame, got {type(stereo).__name__}")
+    check_time("stereo.t", stereo.t)
     for side in ("left", "right"):
         img = np.asarray(getattr(stereo, side))
         if img.dtype != np.uint8 or img.ndim != 2:
@@ -45,15 +55,43 @@ def check_stereo(stereo: StereoFrame, cam: PinholeCamera) -> None:
         if img.shape != (cam.height, cam.width):
             raise InputError(f"stereo.{side}: size {img.shape[1]}x{img.shape[0]} does not match "
                              f"the stereo camera's {cam.width}x{cam.height}")
-    if not np.isfinite(stereo.t):
-        raise InputError(f"stereo.t: must be finite, got {stereo.t}")
 
 
 def check_pose(pose: PoseEstimate) -> None:
-    """Raise InputError unless ``pose.world_from_body`` is a finite rigid transform."""
-    T = np.asarray(pose.world_from_body, dtype=float)
+    """Raise InputError unless ``pose`` is a PoseEstimate at a finite time whose
+    ``world_from_body`` is a finite rigid transform."""
+    if not isinstance(pose, PoseEstimate):
+        raise InputError(f"pose: expected a PoseEstimate (or None), got {type(pose).__name__}")
+    check_time("pose.t", pose.t)
+    try:
+        T = np.asarray(pose.world_from_body, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError("pose.world_from_body: expected a finite 4x4 matrix") from None
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise InputError("pose.world_from_body: expected a finite 4x4 matrix")
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
+        raise InputError(f"pose.world_from_body: last row must be [0, 0, 0, 1], got {T[3]}")
     R = T[:3, :3]
     if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
         raise InputError("pose.world_from_body: rotation block is not a rotation matrix")
+
+
+def check_detections(detections: object, cam: PinholeCamera) -> None:
+    """Raise InputError unless a detector's output is a list of DetectedPlane with colour-image
+    masks and finite, unit, horizontal world normals (a plug-in detector's contract)."""
+    from perception.planes.base import DetectedPlane
+
+    if not isinstance(detections, list):
+        raise InputError(f"detector: detect() must return a list, got {type(detections).__name__}")
+    for i, d in enumerate(detections):
+        if not isinstance(d, DetectedPlane):
+            raise InputError(f"detector: item {i} is a {type(d).__name__}, not a DetectedPlane")
+        m = np.asarray(d.mask)
+        if m.dtype != np.bool_ or m.shape != (cam.height, cam.width):
+            raise InputError(f"detector: item {i}'s mask must be a bool image of the colour "
+                             f"camera's size {(cam.height, cam.width)}, got {m.shape} {m.dtype}")
+        n = np.asarray(d.normal, dtype=float)
+        if n.shape != (3,) or not np.all(np.isfinite(n)) or not np.isfinite(d.offset) \
+                or abs(np.linalg.norm(n) - 1.0) > 1e-6 or abs(n[2]) > 1e-6:
+            raise InputError(f"detector: item {i}'s plane must have a finite unit horizontal "
+                             f"normal and a finite offset, got normal {n} offset {d.offset}")

@@ -15,13 +15,13 @@ Choices (S-MSCKF's image processor, simplified):
 - stereo: KLT left -> right seeded with the feature's last disparity, accepted only on the
   same row (rectified pair), within the disparity range and left-right consistent. A feature
   needs a stereo match in every frame (as in S-MSCKF), which gives it metric depth at once;
-- new corners are Shi-Tomasi (``goodFeaturesToTrack``) per grid cell, masked around existing
-  features, to keep the ~150-200 features spread over the image; but only corners above an
+- new corners are Shi-Tomasi (local maxima of one ``cornerMinEigenVal`` map) with a quota
+  per grid cell, masked around existing features, to keep the ~150-200 features spread over the image; but only corners above an
   *absolute* Shi-Tomasi score, and KLT drops tracks whose window lost its texture. On soft,
   low-contrast images (the simulator's walls) the per-cell relative quality otherwise accepts
   edge points and weak blobs, which slide along their edge frame after frame; such drift is
-  coherent across features and the filter reads it as motion (measured on a 30 s simulated
-  flight: drift 0.73 % with a divergence at 7.8 s without the floors, 0.38 % with them).
+  coherent across features and the filter reads it as motion (measured on the 60 s bench
+  flight, images flat-fielded: drift 0.20 % without the floors, 0.10 % with them).
 """
 
 from __future__ import annotations
@@ -96,6 +96,7 @@ class StereoFrontend:
         self.criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
                          self.opt.klt_iterations, 0.01)
         self.rng = np.random.default_rng(seed)
+        self._k3 = np.ones((3, 3), np.uint8)
         self.gain = self._flat_field(cam, self.opt.vignetting_exponent, self.opt.encoding_gamma)
         self.reset()
 
@@ -118,7 +119,7 @@ class StereoFrontend:
     def _flatten(self, img: NDArray[np.uint8]) -> NDArray[np.uint8]:
         if self.gain is None:
             return img
-        return np.clip(img * self.gain, 0, 255).astype(np.uint8)
+        return cv2.multiply(img, self.gain, dtype=cv2.CV_8U)  # saturating
 
     def reset(self) -> None:
         """Forget all tracks (IDs keep increasing, so they stay unique over a run)."""
@@ -164,7 +165,14 @@ class StereoFrontend:
         return pr, ok
 
     def _detect(self, img: NDArray[np.uint8], existing: F32, want: int) -> F32:
-        """New Shi-Tomasi corners, spread over the grid, away from existing features."""
+        """New Shi-Tomasi corners, spread over the grid, away from existing features.
+
+        One corner-score map for the whole image (``cornerMinEigenVal``, the score of
+        ``goodFeaturesToTrack``), its local maxima above the absolute floor and above 1 % of
+        their grid cell's best (``goodFeaturesToTrack``'s relative rule, per cell), then a
+        greedy pass in score order keeping the minimum distance and the per-cell quota:
+        the work of one ``goodFeaturesToTrack`` per cell, done once.
+        """
         o = self.opt
         w, h = self.size
         mask = np.zeros((h, w), np.uint8)
@@ -175,40 +183,43 @@ class StereoFrontend:
             cv2.circle(mask, (int(x), int(y)), r, 0, -1)
         cells = o.grid_rows * o.grid_cols
         quota = math.ceil(o.max_features / cells)
-        cw, ch = w / o.grid_cols, h / o.grid_rows
-        if len(existing):
-            cell_of = (np.minimum((existing[:, 1] / ch).astype(int), o.grid_rows - 1) * o.grid_cols
-                       + np.minimum((existing[:, 0] / cw).astype(int), o.grid_cols - 1))
-            counts = np.bincount(cell_of, minlength=cells)
-        else:
-            counts = np.zeros(cells, int)
-        found = []
-        # Absolute corner strength (Shi-Tomasi score): on blurred or low-contrast images the
-        # per-cell relative quality level alone accepts edge points, which slide along the
-        # edge (aperture problem) and bias the filter coherently.
-        eig = cv2.cornerMinEigenVal(img, 5, 3) if o.min_corner_eigenvalue > 0 else None
-        for cell in np.argsort(counts, kind="stable"):  # emptiest cells first
-            if want <= 0:
+        counts = np.bincount(self._cells(existing), minlength=cells)
+        score = cv2.cornerMinEigenVal(img, 5, 3)
+        peak = ((score >= cv2.dilate(score, self._k3)) & (mask > 0)
+                & (score >= max(o.min_corner_eigenvalue, 1e-9)))
+        ys, xs = np.nonzero(peak)
+        if len(xs) == 0:
+            return np.empty((0, 2), np.float32)
+        sc = score[ys, xs]
+        order = np.argsort(-sc, kind="stable")[:8 * o.max_features]
+        pts = np.c_[xs[order], ys[order]].astype(np.float32)
+        sc, cell = sc[order], self._cells(pts)
+        best = np.zeros(cells, np.float32)
+        np.maximum.at(best, cell, sc)
+        ok = sc >= 0.01 * best[cell]
+        pts, cell = pts[ok], cell[ok]
+        d2 = ((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1)
+        free = np.ones(len(pts), bool)
+        taken = []
+        for i in range(len(pts)):  # greedy by score: sequential by nature
+            if len(taken) >= want:
                 break
-            n = min(quota - int(counts[cell]), want)
-            if n <= 0:
+            if not free[i] or counts[cell[i]] >= quota:
                 continue
-            r0, c0 = divmod(int(cell), o.grid_cols)
-            y0, y1 = int(r0 * ch), int((r0 + 1) * ch)
-            x0, x1 = int(c0 * cw), int((c0 + 1) * cw)
-            pts = cv2.goodFeaturesToTrack(img[y0:y1, x0:x1], n, 0.01, o.min_distance_px,
-                                          mask=mask[y0:y1, x0:x1], blockSize=5)
-            if pts is not None:
-                pts = pts.reshape(-1, 2) + np.array([x0, y0], np.float32)
-                if eig is not None:
-                    iu, iv = pts.round().astype(int).T
-                    pts = pts[eig[np.clip(iv, 0, h - 1), np.clip(iu, 0, w - 1)]
-                              >= o.min_corner_eigenvalue]
-                found.append(pts)
-                want -= len(pts)
-                for x, y in pts.astype(int):  # keep the spacing across cell borders too
-                    cv2.circle(mask, (int(x), int(y)), r, 0, -1)
-        return np.vstack(found).astype(np.float32) if found else np.empty((0, 2), np.float32)
+            taken.append(i)
+            counts[cell[i]] += 1
+            free &= d2[i] >= o.min_distance_px**2
+        return pts[taken]
+
+    def _cells(self, pts: F32) -> NDArray[np.int64]:
+        """Grid cell index of points (N, 2)."""
+        o = self.opt
+        w, h = self.size
+        if len(pts) == 0:
+            return np.zeros(0, np.int64)
+        row = np.minimum((pts[:, 1] * o.grid_rows / h).astype(np.int64), o.grid_rows - 1)
+        col = np.minimum((pts[:, 0] * o.grid_cols / w).astype(np.int64), o.grid_cols - 1)
+        return row * o.grid_cols + col
 
     # ------------------------------------------------------------------ one frame
     def process(self, frame: StereoFrame, R_cur_prev: F64 | None = None) -> FeatureFrame:

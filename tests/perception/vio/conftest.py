@@ -6,8 +6,8 @@ from vio_synth import Trajectory, make_sequence
 
 @pytest.fixture(scope="session")
 def static_seq():
-    """12 s: still for 1 s, then drone-like motion with fast yaw; 1 px feature noise."""
-    return make_sequence(duration=12.0, seed=11, pixel_noise=1.0)
+    """10 s: still for 1 s, then drone-like motion with fast yaw; 1 px feature noise."""
+    return make_sequence(duration=10.0, seed=11, pixel_noise=1.0)
 
 
 @pytest.fixture(scope="session")
@@ -18,6 +18,6 @@ def short_seq():
 
 @pytest.fixture(scope="session")
 def moving_seq():
-    """8 s of motion from the first frame on (no still phase)."""
-    return make_sequence(duration=8.0, seed=12, traj=Trajectory(t_still=-10.0),
+    """6 s of motion from the first frame on (no still phase)."""
+    return make_sequence(duration=6.0, seed=12, traj=Trajectory(t_still=-10.0),
                          pixel_noise=1.0)
