@@ -28,7 +28,8 @@ NO_IMU = VehicleOptions(imu_rate_hz=0)  # the IMU stream is tested in test_fligh
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_actions_and_offboard(instance, backend):
-    with SitlProcess({"speed": SPEED, "instance": instance}):
+    # COM_OF_LOSS_T long: see test_uploaded_geofence_is_enforced_by_the_vehicle.
+    with SitlProcess({"speed": SPEED, "instance": instance, "params": {"COM_OF_LOSS_T": 5.0}}):
         v = connect_vehicle(api_url(instance), backend, timeout=15.0, options=NO_IMU)
         try:
             v.wait_ready(30.0)
@@ -295,7 +296,10 @@ def test_refusals_timeouts_and_link_loss(instance, backend):
 def test_uploaded_geofence_is_enforced_by_the_vehicle(instance, backend):
     fence = Geofence(polygons=(Polygon(np.array([[-1.5, -1.5], [1.5, -1.5], [1.5, 1.5],
                                                  [-1.5, 1.5]])),))
-    with SitlProcess({"speed": SPEED, "instance": instance}):
+    # A long COM_OF_LOSS_T: at --speed 4 MAVSDK's 20 Hz setpoint resend is 0.2 s of vehicle
+    # time apart, and a busy host (the suite on 2 cores) stalls it past 1 s: the vehicle then
+    # took the offboard-loss action (tested elsewhere) instead of the geofence's Hold.
+    with SitlProcess({"speed": SPEED, "instance": instance, "params": {"COM_OF_LOSS_T": 5.0}}):
         v = connect_vehicle(api_url(instance), backend, timeout=15.0, options=NO_IMU)
         try:
             v.wait_ready(30.0)
