@@ -73,11 +73,14 @@ def trajectories(doc: dict[str, Any], tr: Any, path: Path, trials: int = 4) -> P
             rmse = float(np.sqrt(np.mean(err ** 2)))
             ax.set_title(f"trial {i}: RMSE_x {1000 * rmse:.0f} mm")
         centre, size = tr.room[i]
-        ax.add_patch(plt.Rectangle(centre - size / 2, size, size, fill=False, ec="0.7", lw=0.8))
+        # the episode records the hidden room's centre and largest side, not its outline
+        ax.add_patch(plt.Rectangle(centre - size / 2, size, size, fill=False, ec="0.7", lw=0.8,
+                                   ls=":", label="hidden room (centre, largest side)"))
         ax.set_aspect("equal")
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.autoscale()
+    axes[0][0].legend(fontsize=7, loc="best")
     if lc is not None:
         fig.colorbar(lc, ax=axes[0].tolist(), label="error (m)")
     return _save(fig, path)
