@@ -14,7 +14,7 @@ difference image, so the report says how much of any miss is the reference's own
 (``pt_noise_over_signal``).
 
 ``--make corridor|default`` first writes the export itself (into ``--work``): the
-corridor-and-room scene of tests/sim/test_transport.py (walls albedo 0.6, a ceiling panel in
+corridor-and-room scene of sim/reference.py (walls albedo 0.6, a ceiling panel in
 each space) or the default scenario's scene, a walking person of sim/person.py held still
 mid-stride mid-room and just behind the doorway, and a fixed camera on the hall's wall that
 faces the doorway (the relay wall that sees the person; the doorway itself is out of view).
@@ -43,7 +43,7 @@ tracer's own noise allows; see ``MEASURED`` below for the rest):
       same, relay-wall pixels    16384  0.955 (0.992)   0.981       1.05        -0.233 % / -0.238 %
       perturbation_patch_size=0.5       0.931 (0.995)   0.968       0.98        -0.295 % / -0.291 %
 
-The corridor is tests/sim/test_transport.py's corridor_and_room (the camera on the hall's
+The corridor is sim/reference.py's corridor_and_room (the camera on the hall's
 south wall, which sees the room through the doorway); the default scene is the working
 tree's default scenario of 2026-12-14 23:06 (opening at the door wall's east end, the camera
 in the flight space looking through it at the hidden room's east wall; relay pixels: that
@@ -123,7 +123,7 @@ class StaticPose:
 def _setups(name: str):
     """(scene, camera eye, camera target, {position name: (x, y, yaw)}) of a check scene."""
     if name == "corridor":
-        from tests.sim.test_transport import corridor_and_room
+        from sim.reference import corridor_and_room
         scene = corridor_and_room()
         # Hall y in [0, 4], doorway x in [1.5, 2.5] at y = 4; the camera faces the hall's
         # south wall (y = 0), which sees the room through the doorway.

@@ -57,7 +57,7 @@ def _standing(scene, xy, yaw: float, seed: int = 11):
 def _cold_compile_s() -> float:
     """Seconds to build and run a small transport in a fresh process with an empty numba
     cache, minus the same with the cache filled."""
-    code = ("from tests.sim.test_transport import corridor_and_room, standing_person, FAST;"
+    code = ("from sim.reference import corridor_and_room, standing_person, COARSE as FAST;"
             "from sim.transport import LightTransport, TransportOptions;"
             "lt = LightTransport(corridor_and_room(), TransportOptions(**FAST));"
             "lt.radiance_flat(standing_person(2.0, 6.0));"
