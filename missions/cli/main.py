@@ -21,7 +21,7 @@ from sim.errors import SimError
 
 #: Command modules under ``missions.cli``, in the order ``--help`` lists them.
 COMMANDS: tuple[str, ...] = ("bench", "mission", "train", "sitl", "sim", "demo", "fly", "dataset",
-                            "eval", "train_baseline", "sim_crb", "replay")
+                            "eval", "train_baseline", "replay")
 
 #: Errors caused by the user's input: printed as one line, exit code 2, no traceback.
 USER_ERRORS = (PerceptionError, SimError, FlightError, MissionsError)

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 #: Extra ``sim`` sub-command modules ``missions.cli.sim_<name>`` (e.g. "crb").
-EXTENSIONS: tuple[str, ...] = ()
+EXTENSIONS: tuple[str, ...] = ("crb",)
 
 log = logging.getLogger(__name__)
 

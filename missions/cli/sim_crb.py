@@ -1,13 +1,12 @@
-"""``crb``: the Cramer-Rao bound on the hidden person's position for a scenario (sim/crb.py).
+"""``sim crb``: the Cramer-Rao bound on the hidden person's position for a scenario (sim/crb.py).
 
 ``--frames N`` frames ``--step-s`` apart from ``--t0`` (default: 10 frames at the paper's 2 Hz
 estimation rate from t = 0): per frame the bound ``sqrt(trace(F^-1))`` (mm) of the colour
 frame's Fisher information about the person's floor position, counting the relay-wall pixels
 (``--all-walls``: every wall pixel), and over the trial the frame-wise bound
 ``sqrt(mean_k trace(F_k^-1))`` and the bound if the person stood still (information summed).
-The exposure is metered on the first frame, as a data set episode's is. ``register`` adds the
-command to whichever sub-command group it is given: ``sim`` (``pathfinder sim crb``, through
-missions/cli/sim.py's EXTENSIONS) or the top level (``pathfinder crb``).
+The exposure is metered on the first frame, as a data set episode's is. It is
+``pathfinder sim crb`` (registered through missions/cli/sim.py's EXTENSIONS).
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """The evaluation on the real simulator: data sets with frames, rebuilt rigs, the CRB column
-and ``pathfinder crb`` -- all on a tiny scene (4 m hall, 64 x 48 frames, coarse transport)."""
+and ``pathfinder sim crb`` -- all on a tiny scene (4 m hall, 64 x 48 frames, coarse transport)."""
 
 from __future__ import annotations
 
@@ -95,7 +95,7 @@ def test_eval_reports_the_crb_beside_the_rmse(tiny, trained, tmp_path):
 
 def test_crb_command(tiny, capsys):
     scen = str(tiny["dir"] / "tiny.toml")
-    assert main(["crb", "--scenario", scen, "--frames", "2", "--step-s", "1.0",
+    assert main(["sim", "crb", "--scenario", scen, "--frames", "2", "--step-s", "1.0",
                  "--resolution", "32x24", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
     frames = doc["frames"]
@@ -107,11 +107,11 @@ def test_crb_command(tiny, capsys):
     rms = math.sqrt(np.mean([f["crb_mm"] ** 2 for f in frames]))
     assert doc["trial"]["crb_mm"] == pytest.approx(rms)
     assert doc["trial"]["static_crb_mm"] < min(f["crb_mm"] for f in frames)
-    assert main(["crb", "--scenario", scen, "--frames", "1", "--resolution", "32x24"]) == 0
+    assert main(["sim", "crb", "--scenario", scen, "--frames", "1", "--resolution", "32x24"]) == 0
     assert "trial: CRB" in capsys.readouterr().out
-    assert main(["crb", "--scenario", scen, "--frames", "0"]) == 2
+    assert main(["sim", "crb", "--scenario", scen, "--frames", "0"]) == 2
     assert "--frames must be at least 1" in capsys.readouterr().err
-    assert main(["crb", "--scenario", scen, "--frames", "100"]) == 2
+    assert main(["sim", "crb", "--scenario", scen, "--frames", "100"]) == 2
     assert "field 'duration'" in capsys.readouterr().err
-    assert main(["crb", "--scenario", scen, "--frames", "2", "--resolution", "wide"]) == 2
+    assert main(["sim", "crb", "--scenario", scen, "--frames", "2", "--resolution", "wide"]) == 2
     assert "--resolution" in capsys.readouterr().err
