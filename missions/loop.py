@@ -12,8 +12,12 @@
    autopilot as external vision (ODOMETRY); the recorder sees every step; a status line shows
    vehicle time, mode, position, the person estimate's error against the truth (and the
    room-centre answer's), the real-time factor and the lag;
-4. when the pilot has landed (or on Ctrl-C: the vehicle lands first) the loop ends and the
-   summary -- the figures of ``pathfinder fly --json`` -- goes to the recorder.
+4. when the pilot has landed -- or on Ctrl-C, an error, or a finite source (a video file) that
+   has no frame left: the vehicle lands first -- the loop waits (bounded) for the autopilot's
+   auto-disarm, and the summary -- the figures of ``pathfinder fly --json``, and the vehicle's
+   final state as its telemetry reports it (``vehicle_final``) -- goes to the recorders.
+   SIGINT is ignored while landing and while the recorders write (a second Ctrl-C must not
+   leave the vehicle in the air or the recording half-written).
 
 Pacing (our design choice, measured by ``pathfinder bench fly``): the vehicle runs on its own
 clock (real time, or ``--speed K``) and is never paused; the loop follows it and *drops
@@ -41,19 +45,19 @@ at hand.
 
 from __future__ import annotations
 
-import json
+import contextlib
 import logging
 import math
-import os
 import selectors
 import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Self, TextIO
 
 import numpy as np
@@ -91,6 +95,9 @@ class LoopOptions(Options):
     flight_timeout_s: float = pydantic.Field(900.0, gt=0.0)
     #: Wall seconds to wait for a camera step's telemetry before the link counts as lost.
     read_timeout_s: float = pydantic.Field(15.0, gt=0.0)
+    #: Vehicle seconds to wait, once landed, for the autopilot's auto-disarm (PX4's
+    #: COM_DISARM_LAND: 2 s) before the final state is recorded (0: do not wait).
+    disarm_wait_s: float = pydantic.Field(4.0, ge=0.0)
 
 
 # ============================================================================ metrics
@@ -138,6 +145,20 @@ def _finite(x: Any) -> Any:
     return x
 
 
+@contextlib.contextmanager
+def _sigint_held() -> Iterator[None]:
+    """SIGINT ignored inside (main thread only; elsewhere signals cannot be set): for landing
+    and for writing the recording after a first Ctrl-C."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
 # ============================================================================ the loop
 class ClosedLoop:
     """One flight: source -> pipeline -> vehicle (external vision) and pilot, recorded."""
@@ -145,8 +166,10 @@ class ClosedLoop:
     def __init__(self, vehicle: Any, source: SensorSource, pipeline: PerceptionPipeline,
                  pilot: Any, recorder: Recorder | None = None,
                  options: LoopOptions | None = None, status: TextIO | None = None,
-                 run_options: dict[str, Any] | None = None) -> None:
+                 run_options: dict[str, Any] | None = None,
+                 initial_pose: F64 | None = None) -> None:
         self.vehicle, self.source, self.pipeline, self.pilot = vehicle, source, pipeline, pilot
+        self.initial_pose = None if initial_pose is None else np.asarray(initial_pose, float)
         self.recorder = recorder or NullRecorder()
         self.options = options or LoopOptions()
         self.status = status
@@ -196,7 +219,8 @@ class ClosedLoop:
         src.start()
         info = RunInfo(src.rig, src.info, src.clock_offset_s,
                        {**self.run_options, "pipeline": echo_options(self.pipeline.options)},
-                       getattr(self.pilot, "mission", None), self.pilot.name)
+                       getattr(self.pilot, "mission", None), self.pilot.name,
+                       self.initial_pose)
         self.recorder.start(info)
         wall0, veh0 = time.monotonic(), float(self.vehicle.vehicle_time)
         t_flight0: float | None = None
@@ -233,6 +257,11 @@ class ClosedLoop:
                         raise MissionsError(f"the flight took more than {o.flight_timeout_s:g} "
                                             "s of vehicle time: landing and giving up")
                 self._show(state, wall0, veh0)
+                if getattr(src, "exhausted", False) and not self.pilot.done:
+                    # a video file (or a recording) has no frame left: nothing more to see
+                    self.event("source_ended", "the camera source has no more frames: landing")
+                    self._land("after the source ended")
+                    break
         except KeyboardInterrupt:
             interrupted = True
             self.event("interrupted", "Ctrl-C: landing")
@@ -240,27 +269,73 @@ class ClosedLoop:
         except BaseException as err:
             error = err
             self.event("error", str(err))
-            self._land()
+            self._land("after the error")
             raise
         finally:
-            wall = time.monotonic() - wall0
-            veh = float(self.vehicle.vehicle_time) - veh0
-            summary = self._summary(wall, veh, t_flight0, interrupted, error)
-            if self._tty:
-                self._print("\n")
-            self.recorder.close(summary)
-            self.summary = summary
+            with _sigint_held():  # a second Ctrl-C must not lose the recording
+                if t_flight0 is not None:
+                    self._wait_disarmed()
+                wall = time.monotonic() - wall0
+                veh = float(self.vehicle.vehicle_time) - veh0
+                summary = self._summary(wall, veh, t_flight0, interrupted, error)
+                if self._tty:
+                    self._print("\n")
+                self.recorder.close(summary)
+                self.summary = summary
         return summary
 
-    def _land(self) -> None:
-        """Land the vehicle (if it flies), tolerating a second failure."""
+    def _land(self, why: str = "after the interruption") -> None:
+        """Land the vehicle (if it flies), tolerating a second failure; the event says where
+        the telemetry has it afterwards (on the ground or not, armed or not)."""
+        # A second Ctrl-C while landing would leave the vehicle in the air, so SIGINT is
+        # ignored until it is down (or the pilot's bounded landing wait gives up).
+        with _sigint_held():
+            self._land_now(why)
+
+    def _land_now(self, why: str) -> None:
         try:
             s = self.vehicle.latest()
             if s is not None and s.in_air:
                 self.pilot.abort()
-                self.event("landed", "after the interruption")
+                s = self.vehicle.latest()
+                if s is not None and not s.in_air:
+                    self.event("landed", f"{why}: on the ground at "
+                               f"({s.position[0]:.2f}, {s.position[1]:.2f}, "
+                               f"{s.position[2]:.2f}), {'armed' if s.armed else 'disarmed'}")
+                else:
+                    self.event("error", f"landing {why}: the vehicle still reports flying")
         except Exception as err:  # noqa: BLE001 - reported, the summary is still written
-            log.error("landing after the interruption failed: %s", err)
+            log.error("landing %s failed: %s", why, err)
+            self.event("error", f"landing {why} failed: {err}")
+
+    def _wait_disarmed(self) -> None:
+        """On the ground and still armed: wait (bounded) for the auto-disarm, then say so."""
+        wait = getattr(self.vehicle, "wait_until", None)
+        if wait is None or self.options.disarm_wait_s <= 0:
+            return
+        try:
+            s = self.vehicle.latest()
+            if s is None or s.in_air or not s.armed:
+                return
+            wait(lambda: (x := self.vehicle.latest()) is not None and not x.armed or None,
+                 self.options.disarm_wait_s, "auto-disarm after landing")
+            self.event("disarmed", "on the ground")
+        except Exception as err:  # noqa: BLE001 - reported in the final state
+            log.warning("the vehicle did not disarm after landing: %s", err)
+
+    def _final_state(self) -> dict[str, Any] | None:
+        """The vehicle as its telemetry reports it when the loop ends (None: no telemetry)."""
+        try:
+            s = self.vehicle.latest()
+        except Exception:  # noqa: BLE001 - a lost link: nothing to report
+            return None
+        if s is None:
+            return None
+        mode = getattr(s.mode, "value", s.mode)
+        return {"t": float(s.t) - float(self.source.clock_offset_s)
+                if math.isfinite(self.source.clock_offset_s) else math.nan,
+                "in_air": bool(s.in_air), "armed": bool(s.armed), "mode": str(mode),
+                "position": [float(x) for x in s.position]}
 
     def _strides_allowed(self) -> list[int]:
         """Frame strides that keep every estimation frame: the divisors of the camera rate's
@@ -306,7 +381,9 @@ class ClosedLoop:
             rate = self.source.info.rate_hz
             ke = nxt if ne is None else max(nxt, math.ceil(ne * rate - 1e-6))
             nxt = max(min(latest, ke), nxt)
-        return nxt
+        # a finite source (a video file): the stride's grid may step past its last frame
+        end = getattr(self.source, "final_index", None)
+        return nxt if end is None else min(nxt, int(end))
 
     def _after_step(self, step: Any, out: PipelineStep, state: Any) -> None:
         pose = out.pose
@@ -417,6 +494,7 @@ class ClosedLoop:
             "wall_steps": {str(k): int(v) for k, v in sorted(self._walls.items())},
             "interrupted": interrupted,
             "error": None if error is None else str(error),
+            "vehicle_final": self._final_state(),
             "wall_s": wall,
             "vehicle_s": veh,
             "frames": self._frames,
@@ -463,8 +541,8 @@ def run_flight(vehicle: Any, source: SensorSource, mission: Any, estimator: Any,
     from missions.planner import ActivePilot, MissionPilot, RelayWallPlanner
 
     state = vehicle.latest()
-    pipeline = PerceptionPipeline(source.rig, estimator, config.pipeline,
-                                  initial_pose=None if state is None else state.world_from_body)
+    initial = None if state is None else state.world_from_body
+    pipeline = PerceptionPipeline(source.rig, estimator, config.pipeline, initial_pose=initial)
     pipeline.warm_up()
     if config.planner.kind == "active":
         if planner is None:
@@ -478,77 +556,25 @@ def run_flight(vehicle: Any, source: SensorSource, mission: Any, estimator: Any,
     else:
         pilot = MissionPilot(vehicle, mission)
     loop = ClosedLoop(vehicle, source, pipeline, pilot, recorder, config.loop, status,
-                      run_options)
+                      run_options, initial)
     return loop.run()
 
 
-class JsonReport:
-    """The recorder that writes ``report.json`` (the summary) atomically at the end."""
+class NoNetwork:
+    """The NLOS stage without a network: reads every plane, estimates nothing (fusion then
+    only predicts and the person estimate stays empty). ``pathfinder fly`` uses it when the
+    shipped checkpoint is not in the checkout, so a flight still runs VIO and the relay-wall
+    front-end and writes its recording and report (``nlos_network`` says "absent")."""
 
-    def __init__(self, out_dir: str | os.PathLike) -> None:
-        self.path = Path(out_dir) / "report.json"
+    opts = None
 
-    def start(self, run: RunInfo) -> None:
-        """Nothing to write yet."""
+    def usable(self, patch: Any) -> bool:
+        """Every patch (so the front-end's walls are chosen as with a network)."""
+        return True
 
-    def camera_step(self, step: Any, pose: PoseEstimate | None, vehicle: Any) -> None:
-        """Not recorded here."""
-
-    def estimation_step(self, t: float, result: PipelineStep, truth: SourceTruth | None
-                        ) -> None:
-        """In the summary's series."""
-
-    def event(self, t: float, kind: str, message: str = "") -> None:
-        """In the summary's events."""
-
-    def close(self, summary: dict[str, Any]) -> None:
-        """Write the summary (temporary file, then rename)."""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=".report.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                json.dump(summary, f, indent=1)
-                f.flush()
-                os.fsync(f.fileno())
-            os.chmod(tmp, 0o644)  # mkstemp makes it private; a report is for reading
-            os.replace(tmp, self.path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-
-
-# ============================================================================ pre-flight
-def preflight_failures(vehicle: Any, mission: Any, min_battery: float = 0.3,
-                       timeout_s: float = 5.0) -> list[str]:
-    """What stops a real flight: link, position source (GPS or vision: a home), health
-    (pre-arm checks), battery, geofence (an empty list: go)."""
-    from flight.errors import LinkError, VehicleError
-
-    out: list[str] = []
-    try:
-        s = vehicle.wait_ready(timeout=timeout_s)
-    except LinkError as err:
-        return [f"link: {err}"]
-    except VehicleError:
-        s = vehicle.latest()
-        if s is None:
-            return ["link: no telemetry from the vehicle"]
-        if s.home is None:
-            out.append("position: the vehicle has no home (no GPS fix or vision position)")
-        else:
-            out.append("health: the vehicle reports failing pre-arm checks")
-    b = s.battery
-    if b is None or not math.isfinite(b.remaining):
-        out.append("battery: the vehicle reports no battery state")
-    elif b.remaining < min_battery:
-        out.append(f"battery: {100 * b.remaining:.0f} % left, below the {100 * min_battery:.0f}"
-                   " % a flight needs")
-    fence = mission.geofence
-    if not (fence.polygons or fence.circles) or fence.max_altitude_m is None:
-        out.append("geofence: the mission has no inclusion area and maximum altitude")
-    elif not bool(np.all(fence.contains(np.asarray(s.position, float)[None, :2]))):
-        out.append("geofence: the vehicle is outside the mission's geofence")
-    return out
+    def estimate(self, patches: list[Any]) -> list[Any]:
+        """No estimate."""
+        return []
 
 
 # ============================================================================ the SITL

@@ -758,7 +758,9 @@ class McapRecorder:
                 "options": json.dumps(jsonable(run.options)),
                 "mission": json.dumps(jsonable(run.mission)),
                 "recording": json.dumps(jsonable(self.options)),
-                "floor_plan": json.dumps(self.floor_plan)}
+                "floor_plan": json.dumps(self.floor_plan),
+                "initial_pose": json.dumps(None if getattr(run, "initial_pose", None) is None
+                                           else np.asarray(run.initial_pose, float).tolist())}
 
     def _write_static(self, rig: StereoRig) -> None:
         tf = [transform_stamped(0.0, BODY, OPTICAL["left"], rig.body_from_left),
@@ -975,7 +977,8 @@ class RecordingReader:
             return {}
         out: dict[str, Any] = {}
         for k, v in m.items():
-            if k in ("rig", "source", "options", "mission", "recording", "floor_plan"):
+            if k in ("rig", "source", "options", "mission", "recording", "floor_plan",
+                     "initial_pose"):
                 out[k] = json.loads(v) if v else None
             elif k in ("clock_offset_s", "wall_start_unix"):
                 out[k] = float(v)

@@ -45,6 +45,9 @@ class RunInfo:
     options: dict[str, Any] = field(default_factory=dict)
     mission: Any = None
     planner: str = "fixed"
+    #: world_from_body the pipeline's VIO started at (4x4; None: the origin). A replay starts
+    #: its VIO there too, so it reproduces the live run's poses.
+    initial_pose: Any = None
 
 
 @runtime_checkable

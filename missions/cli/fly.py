@@ -3,8 +3,11 @@
 With no options it builds the default occluded-room scenario, starts the built-in SITL vehicle
 (a ``pathfinder sitl`` child process), takes off, flies, runs VIO -> planes -> NLOS network ->
 fusion at every camera step with the cameras rendered from the pose the autopilot reports and
-the IMU from its HIGHRES_IMU, sends VIO back as external vision, and lands; it writes
-``report.json`` to ``--out`` (default ``out/fly``) and, with ``--json``, prints the figures.
+the IMU from its HIGHRES_IMU, sends VIO back as external vision, and lands. It writes to
+``--out`` (default ``out/fly``) the flight recording ``flight.mcap`` (images, poses, IMU,
+per-plane estimates, the fused trajectory, the ground truth when simulated: Foxglove and ROS 2
+tools read it), ``report.json``, the PNG plots and ``report.html``; with ``--json`` it prints
+the figures. Ctrl-C lands the vehicle and still writes everything recorded (exit 130).
 
 - ``--connect URL`` flies an already running vehicle (PX4 SITL: ``udpin://0.0.0.0:14540``).
   A vehicle the loop did not start may be real: ``--sitl`` declares it a simulator;
@@ -12,10 +15,22 @@ the IMU from its HIGHRES_IMU, sends VIO back as external vision, and lands; it w
   battery, geofence) and refuses if any fails. Without either flag, ``--connect`` is refused.
 - ``--planner active`` (default) steers toward the most informative relay walls
   (``missions.planner``); ``--planner fixed`` flies the mission as written.
-- ``--camera`` other than ``sim`` (a V4L2 device, a video file, ``realsense``) is not
-  available yet: it raises a clear error until the live sources land.
+- ``--camera DEVICE|FILE|realsense`` replaces the simulator's cameras with live frames
+  (``missions.sources.camera.open_live_source``; options in ``[camera]``/``[realsense]``),
+  with the vehicle's IMU and pose. The simulator's oracle walls and the active planner's
+  forward model do not exist there, so the defaults become ``--planes ransac`` and
+  ``--planner fixed``. An OpenCV camera or video must be a side-by-side stereo pair
+  (``[camera] layout = "side_by_side"``): a mono one has neither the stereo pair for VIO nor
+  depth for the walls, and is refused. A video file that ends lands the vehicle. RealSense
+  needs ``pyrealsense2`` (refused before anything starts without it).
+- Without ``--checkpoint`` and without the shipped checkpoint in the checkout, the flight
+  still runs -- VIO, relay walls, recording and report -- with a warning and no NLOS network:
+  no person estimate (``nlos_network: "absent"`` in report.json, RMSE null). A
+  ``--checkpoint`` that does not exist is an error.
 - ``--config FILE`` (TOML/YAML) sets any option: sections ``[pipeline]``
-  (``perception.pipeline.PipelineOptions``), ``[planner]``, ``[loop]``, ``[source]``; flags win.
+  (``perception.pipeline.PipelineOptions``), ``[planner]``, ``[loop]``, ``[source]``,
+  ``[recording]`` (``missions.recording.RecordingOptions``), ``[report]``, ``[preflight]``,
+  ``[camera]``, ``[realsense]``; flags win.
 """
 
 from __future__ import annotations
@@ -50,7 +65,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--real", action="store_true",
                    help="the vehicle at --connect is real: fly after pre-flight checks")
     p.add_argument("--camera", default="sim",
-                   help="sensor source: sim (default), a V4L2 device, a video file, realsense")
+                   help="sensor source: sim (default), a V4L2 device or video file (a "
+                        "side-by-side stereo pair: [camera] layout in --config), realsense")
     p.add_argument("--mission", default=str(DEFAULT_MISSION),
                    help="mission (.plan, .toml, .yaml; default missions/plans/default.plan)")
     p.add_argument("--planner", choices=("active", "fixed"), default=None,
@@ -80,6 +96,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _config_model() -> Any:
     from missions.loop import LoopOptions
     from missions.planner import PlannerOptions
+    from missions.preflight import PreflightOptions
+    from missions.recording import RecordingOptions
+    from missions.report import ReportOptions
+    from missions.sources.camera import CameraOptions
+    from missions.sources.realsense import RealSenseOptions
     from missions.sources.sim import SimSourceOptions
     from perception.config import Options
     from perception.pipeline import PipelineOptions
@@ -93,6 +114,11 @@ def _config_model() -> Any:
         planner: PlannerOptions = PlannerOptions(kind="active")
         loop: LoopOptions = LoopOptions()
         source: SimSourceOptions = SimSourceOptions(stereo_size=(320, 240))
+        recording: RecordingOptions = RecordingOptions()
+        report: ReportOptions = ReportOptions()
+        preflight: PreflightOptions = PreflightOptions()
+        camera: CameraOptions = CameraOptions()
+        realsense: RealSenseOptions = RealSenseOptions()
 
     return FlyConfig
 
@@ -123,8 +149,14 @@ def build_config(args: argparse.Namespace) -> Any:
     model = _config_model()
     data = model().model_dump()
     source = "defaults"
+    given = read_mapping(args.config) if args.config else {}
+    if getattr(args, "camera", "sim") != "sim":
+        # live frames: no oracle walls, no forward model for the active planner (the file's
+        # values still win)
+        data = _merge(data, {"pipeline": {"planes": {"detector": {"kind": "ransac"}}},
+                             "planner": {"kind": "fixed"}})
     if args.config:
-        data = _merge(data, read_mapping(args.config))
+        data = _merge(data, given)
         source = args.config
     flags: dict[str, Any] = {}
     if args.planner is not None:
@@ -143,9 +175,13 @@ def check_args(args: argparse.Namespace) -> None:
     """Refuse what cannot or must not fly, before anything starts."""
     from missions.errors import MissionsError
 
-    if args.camera != "sim":
-        raise MissionsError(f"--camera {args.camera}: live cameras, video files and RealSense "
-                            "are not available yet (only --camera sim)")
+    if args.camera == "realsense":
+        from missions.sources.realsense import import_pyrealsense2
+
+        import_pyrealsense2()  # a clear MissionsError without the SDK, before anything starts
+    if args.camera != "sim" and args.planner == "active":
+        raise MissionsError(f"--planner active needs the simulator's forward model; with "
+                            f"--camera {args.camera} use --planner fixed")
     if not (math.isfinite(args.speed) and args.speed > 0):
         raise MissionsError(f"--speed must be a positive number, got {args.speed}")
     if args.real and args.sitl:
@@ -158,25 +194,32 @@ def check_args(args: argparse.Namespace) -> None:
                             "--sitl if it is a simulator")
 
 
-def checkpoint_path(args: argparse.Namespace) -> Path:
-    """The NLOS checkpoint to use (a clear error when it is missing)."""
+#: What ``pathfinder fly`` says when it flies without the network.
+NO_NETWORK = ("the shipped NLOS checkpoint {path} is not in this checkout: flying without the "
+              "NLOS network (VIO, relay walls, recording and report; no person estimate). "
+              "Pass --checkpoint CKPT, or train one: `pathfinder train --preset small`")
+
+
+def checkpoint_path(args: argparse.Namespace) -> Path | None:
+    """The NLOS checkpoint to use; None when none was asked for and the shipped one is not
+    in the checkout (the flight then runs without the network); a clear error when an asked
+    one is missing."""
     from missions.errors import MissionsError
 
-    path = Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT
+    if args.checkpoint is None:
+        return DEFAULT_CHECKPOINT if DEFAULT_CHECKPOINT.is_file() else None
+    path = Path(args.checkpoint)
     if not path.is_file():
-        hint = ("the shipped small checkpoint is not in this checkout yet; train one with "
-                "`pathfinder train --preset small` and pass --checkpoint"
-                if args.checkpoint is None else "no such file")
-        raise MissionsError(f"NLOS checkpoint {path}: {hint}")
+        raise MissionsError(f"NLOS checkpoint {path}: no such file")
     return path
 
 
-def make_recorders(out_dir: Path, config: Any) -> list[Any]:
-    """The recorders of a flight (``missions.recording_api.Recorder``): report.json; MCAP,
-    plots and the HTML report plug in here."""
-    from missions.loop import JsonReport
+def make_recorders(out_dir: Path, config: Any, floor_plan: Any = None) -> list[Any]:
+    """The recorders of a flight (``missions.recording_api.Recorder``), in closing order: the
+    MCAP recording, then the report (report.json, PNG plots, HTML)."""
+    from missions.report import flight_recorders
 
-    return [JsonReport(out_dir)]
+    return flight_recorders(out_dir, config.recording, config.report, floor_plan)
 
 
 def fly(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
@@ -185,24 +228,39 @@ def fly(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
     from flight.mission import load_mission
     from flight.vehicle import connect_vehicle
     from missions.errors import MissionsError
-    from missions.loop import BuiltinSitl, preflight_failures, run_flight
+    from missions.loop import BuiltinSitl, NoNetwork, run_flight
+    from missions.preflight import run_preflight
     from missions.recording_api import RecorderSet
-    from missions.sources.sim import SimSource
-    from perception.nlos.infer import NlosEstimator
+    from missions.report import FloorPlan
     from perception.pipeline import echo_options
-    from sim.scenario import load_scenario
 
     check_args(args)
     config = build_config(args)
     ckpt = checkpoint_path(args)
     mission = load_mission(args.mission)
-    scenario = load_scenario(args.scenario)
-    if args.seed is not None:
-        scenario = scenario.with_seed(args.seed)
+    live = args.camera != "sim"
+    if live and args.camera != "realsense" and config.camera.layout == "mono":
+        raise MissionsError(f"--camera {args.camera}: a mono camera gives neither the stereo "
+                            "pair VIO needs nor the depth the relay-wall detector needs; a "
+                            "side-by-side stereo camera or video works with [camera] layout = "
+                            "\"side_by_side\" in --config, or use --camera realsense")
+    scenario = None
+    if not live:
+        from sim.scenario import load_scenario
+
+        scenario = load_scenario(args.scenario)
+        if args.seed is not None:
+            scenario = scenario.with_seed(args.seed)
     out_dir = Path(args.out)
+    say = status if status is not None else sys.stderr
+    if ckpt is None:  # a warning even with --json or --quiet (on stderr)
+        say.write(f"pathfinder fly: warning: {NO_NETWORK.format(path=DEFAULT_CHECKPOINT)}\n")
+        say.flush()
     if status is not None:
-        status.write(f"pathfinder fly: scenario {scenario.name} (seed {scenario.seed}), mission "
-                     f"{args.mission}, planner {config.planner.kind}, checkpoint {ckpt}\n"
+        where = f"camera {args.camera}" if live else \
+            f"scenario {scenario.name} (seed {scenario.seed})"
+        status.write(f"pathfinder fly: {where}, mission {args.mission}, planner "
+                     f"{config.planner.kind}, checkpoint {ckpt or 'none'}\n"
                      + echo_options(config.pipeline) + "\n")
         status.flush()
 
@@ -214,23 +272,42 @@ def fly(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
         else:
             url = args.connect
         vehicle = connect_vehicle(url, args.backend, timeout=30.0)
-        if args.real:  # before the scene is built: refuse early
-            failures = preflight_failures(vehicle, mission)
-            if failures:
-                raise MissionsError("pre-flight checks failed, not flying: "
-                                    + "; ".join(failures))
+        preflight = None
+        if args.real:  # before the scene or the camera is opened: refuse early
+            report = run_preflight(vehicle, mission, config.preflight)
+            preflight = report.as_dict()
+            report.raise_if_failed()
         else:
             vehicle.wait_ready(timeout=60.0)
-        if status is not None:
-            status.write("pathfinder fly: building the scene and its light transport...\n")
-            status.flush()
-        source = SimSource(scenario, vehicle, config.source)
-        estimator = NlosEstimator(str(ckpt), config.pipeline.nlos.infer)
-        recorder = RecorderSet(make_recorders(out_dir, config))
+        floor = None
+        if live:
+            from missions.sources.camera import open_live_source
+
+            source = open_live_source(args.camera, vehicle, config.camera, config.realsense)
+        else:
+            from missions.sources.sim import SimSource
+
+            if status is not None:
+                status.write("pathfinder fly: building the scene and its light transport...\n")
+                status.flush()
+            source = SimSource(scenario, vehicle, config.source)
+            floor = FloorPlan.from_scene(source.sim_rig.scene)
+        if ckpt is None:
+            estimator: Any = NoNetwork()
+        else:
+            from perception.nlos.infer import NlosEstimator
+
+            estimator = NlosEstimator(str(ckpt), config.pipeline.nlos.infer)
+        recorder = RecorderSet(make_recorders(out_dir, config, floor))
+        run_options = {"scenario": None if scenario is None else scenario.name,
+                       "seed": None if scenario is None else scenario.seed,
+                       "camera": args.camera, "mission": str(args.mission),
+                       "checkpoint": None if ckpt is None else str(ckpt),
+                       "nlos_network": "absent" if ckpt is None else "loaded",
+                       "url": url, "speed": args.speed if sitl else None,
+                       "real": bool(args.real), "preflight": preflight}
         return run_flight(vehicle, source, mission, estimator, config, recorder, status,
-                          {"scenario": scenario.name, "seed": scenario.seed,
-                           "mission": str(args.mission), "checkpoint": str(ckpt),
-                           "url": url, "speed": args.speed if sitl else None})
+                          run_options)
     finally:
         if vehicle is not None:
             vehicle.close()
@@ -256,8 +333,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"pathfinder fly: {summary['planner']} flight of {num('duration_s', '.1f')} s: "
               f"RMSE_x {num('rmse_x_mm', '.0f')} mm (room centre "
               f"{num('centre_rmse_x_mm', '.0f')} mm), RMSE_v {num('rmse_v_mm_s', '.0f')} "
-              f"mm/s, real-time factor {num('realtime_factor', '.2f')}; report in "
-              f"{Path(args.out) / 'report.json'}")
+              f"mm/s, real-time factor {num('realtime_factor', '.2f')}"
+              + ("" if (summary.get("run") or {}).get("nlos_network") != "absent" else
+                 " (no NLOS network: no person estimate)")
+              + f"; report in {Path(args.out) / 'report.html'}")
     if summary.get("interrupted"):
         return 130
     return 0

@@ -20,7 +20,8 @@ Motion -- the documented degraded modes, since a plain camera has no IMU:
   tripod): again ``pose_source = "truth"``.
 
 The relay-wall detector needs depth: a side-by-side pair gives it through SGBM; a mono camera
-gives none, so its steps are flagged ``insufficient_depth`` by the front-end (use RealSense).
+gives none, and the front-end refuses its estimation steps (an ``InputError``), so
+``pathfinder fly`` refuses a mono camera up front (use a stereo pair or RealSense).
 
 Timing. A *video file* has step k at ``k / fps`` (the file's rate or the ``fps`` option) and is
 read on demand: never behind (``latest_index`` is the next frame) unless ``realtime`` paces
@@ -292,6 +293,11 @@ class CameraSource:
             last = self._captured
             t_last = self._stamps.get(last, 0.0)
         return t_last + (index - last) / self.fps
+
+    @property
+    def final_index(self) -> int | None:
+        """The last frame of a video file (None: a device, or a file of unknown length)."""
+        return self.frame_count - 1 if self.is_file and self.frame_count > 0 else None
 
     @property
     def exhausted(self) -> bool:

@@ -339,6 +339,11 @@ class ReplaySource:
         return list(self._indices)
 
     @property
+    def final_index(self) -> int:
+        """The last step."""
+        return len(self._times) - 1
+
+    @property
     def exhausted(self) -> bool:
         """True once the last step was read."""
         return self._last_index is not None and self._last_index >= len(self._times) - 1
@@ -522,8 +527,12 @@ class ReplaySource:
 
     @property
     def initial_pose(self) -> F64 | None:
-        """A starting pose for VIO: the first recorded telemetry pose, else the first true
-        pose, else None (VIO starts at the origin)."""
+        """A starting pose for VIO: the one the live run's VIO started at (a PathFinder
+        recording stores it; not when replaying from ``start_s`` on), else the first recorded
+        telemetry pose, else the first true pose, else None (VIO starts at the origin)."""
+        rec = self.recorded.get("initial_pose")
+        if rec is not None and self.options.start_s == 0.0:
+            return np.array(rec, float)
         for name in ("vehicle_pose", "true_pose"):
             topic = self._resolved[name]
             if topic is None:

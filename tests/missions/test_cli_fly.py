@@ -1,24 +1,45 @@
-"""``pathfinder fly``: refusals, pre-flight checks, a whole flight from the command line, and
-the default mission in CI with the shipped checkpoint."""
+"""``pathfinder fly``: refusals, pre-flight checks, a whole flight from the command line with
+its recording and report, the same flight replayed, Ctrl-C on a real ``pathfinder fly``
+process, a side-by-side stereo video as the camera, and the default mission in CI with the
+shipped checkpoint."""
 
 from __future__ import annotations
 
+import base64
+import contextlib
+import io
 import json
 import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 import torch
 import yaml
 from test_loop import MISSION
 from test_sources_sim import SMALL
 
+import missions.cli.fly as fly_cli
 from flight.sitl import SitlOptions, SitlVehicle
 from missions.cli.fly import DEFAULT_CHECKPOINT, JSON_KEYS
 from missions.cli.main import main
+from missions.recording import RecordingReader
 from perception.nlos.checkpoint import save_checkpoint
 from perception.nlos.model import NlosPatchNet
 from perception.nlos.normalise import Normalisation
 from perception.nlos.options import preset
+
+ROOT = Path(__file__).resolve().parents[2]
+#: A mission without a geofence (a real flight must have one).
+NO_FENCE = MISSION.replace("[geofence]\nmax_altitude = 2.5\n", "").replace(
+    "polygons = [{points = [[-1.5, -1.5], [4.5, -1.5], [4.5, 3.5], [-1.5, 3.5]]}]\n", "")
 
 
 @pytest.fixture(scope="module")
@@ -32,10 +53,22 @@ def files(tmp_path_factory):
     torch.manual_seed(0)
     ckpt = save_checkpoint(d / "tiny.safetensors", NlosPatchNet(opts.net).eval(), {
         "options": opts.model_dump(mode="json"), "normalisation": Normalisation().to_dict()})
+    # short pre-flight waits (the SITL lacks EKF2's parameters: each costs the timeout)
+    preflight = d / "fast_preflight.toml"
+    preflight.write_text("[preflight]\nparam_timeout_s = 0.5\nrate_window_s = 0.5\n"
+                         "health_timeout_s = 1.0\n")
     return {"scenario": str(scenario), "mission": str(mission), "checkpoint": str(ckpt),
-            "dir": d}
+            "preflight": str(preflight), "dir": d}
 
 
+def flags(files, instance, out):
+    """A short fixed-planner flight of the small scenario at 4x."""
+    return ["--speed", "4", "--instance", str(instance), "--planner", "fixed",
+            "--scenario", files["scenario"], "--mission", files["mission"],
+            "--checkpoint", files["checkpoint"], "--stereo-size", "160x120", "--out", str(out)]
+
+
+# ============================================================================ refusals
 def test_a_vehicle_that_may_be_real_is_refused(capsys, files):
     rc = main(["fly", "--connect", "udpin://0.0.0.0:14599", "--checkpoint", files["checkpoint"]])
     assert rc == 2
@@ -44,48 +77,223 @@ def test_a_vehicle_that_may_be_real_is_refused(capsys, files):
     assert "Traceback" not in err
 
 
-def test_live_cameras_are_not_available_yet(capsys, files):
-    assert main(["fly", "--camera", "/dev/video0", "--checkpoint", files["checkpoint"]]) == 2
-    assert "not available yet" in capsys.readouterr().err
-
-
 def test_a_missing_checkpoint_is_named(capsys, tmp_path):
     assert main(["fly", "--checkpoint", str(tmp_path / "none.safetensors")]) == 2
     assert "none.safetensors: no such file" in capsys.readouterr().err
 
 
+def test_a_mono_camera_and_the_active_planner_on_live_frames_are_refused(capsys, files,
+                                                                         tmp_path):
+    video = tmp_path / "mono.avi"
+    assert main(["fly", "--camera", str(video), "--checkpoint", files["checkpoint"]]) == 2
+    err = capsys.readouterr().err
+    assert "a mono camera gives neither the stereo pair" in err and "side_by_side" in err
+    assert main(["fly", "--camera", str(video), "--planner", "active"]) == 2
+    assert "--planner active needs the simulator's forward model" in capsys.readouterr().err
+
+
+def test_realsense_without_its_sdk_is_refused_before_anything_starts(capsys):
+    try:
+        import pyrealsense2  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        pytest.skip("pyrealsense2 is installed here: the refusal cannot happen")
+    t0 = time.monotonic()
+    assert main(["fly", "--camera", "realsense"]) == 2
+    assert "pyrealsense2" in capsys.readouterr().err
+    assert time.monotonic() - t0 < 5.0  # no vehicle was started to find out
+
+
 def test_a_real_vehicle_failing_preflight_checks_is_not_flown(capsys, files):
+    no_fence = files["dir"] / "no_fence.toml"
+    no_fence.write_text(NO_FENCE)
     sitl = SitlVehicle(SitlOptions(speed=2.0, instance=64)).start()
     try:
+        common = ["fly", "--connect", "udpin://0.0.0.0:14604", "--real",
+                  "--scenario", files["scenario"], "--checkpoint", files["checkpoint"],
+                  "--out", str(files["dir"] / "real"), "--config", files["preflight"]]
+        # a mission without a geofence
+        rc_fence = main([*common, "--mission", str(no_fence)])
+        err_fence = capsys.readouterr().err
+        # a low battery
         sitl.set_battery(0.12)
-        rc = main(["fly", "--connect", "udpin://0.0.0.0:14604", "--real",
-                   "--scenario", files["scenario"], "--mission", files["mission"],
-                   "--checkpoint", files["checkpoint"], "--out", str(files["dir"] / "real")])
+        rc_battery = main([*common, "--mission", files["mission"]])
+        err_battery = capsys.readouterr().err
         armed = sitl.armed
     finally:
         sitl.stop()
-    assert rc == 2 and not armed
-    err = capsys.readouterr().err
-    assert "pre-flight checks failed, not flying" in err and "battery" in err
+    assert rc_fence == rc_battery == 2 and not armed
+    assert "pre-flight checks failed, not flying" in err_fence
+    assert "geofence: the mission has no inclusion area" in err_fence
+    assert "battery: 12 % left" in err_battery and "geofence" not in err_battery
+    assert "Traceback" not in err_fence + err_battery
+    assert not (files["dir"] / "real" / "flight.mcap").exists()  # refused before recording
 
 
-def test_a_flight_from_the_command_line(capsys, files):
+# ============================================================================ a flight
+@pytest.fixture(scope="module")
+def flight(files):
     out = files["dir"] / "flight"
-    rc = main(["fly", "--json", "--speed", "2", "--instance", "65", "--planner", "fixed",
-               "--scenario", files["scenario"], "--mission", files["mission"],
-               "--checkpoint", files["checkpoint"], "--stereo-size", "160x120",
-               "--out", str(out)])
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        rc = main(["fly", "--json", *flags(files, 65, out)])
+    return rc, out, printed.getvalue()
+
+
+def test_a_flight_writes_its_recording_report_plots_and_html(flight):
+    rc, out, stdout = flight
     assert rc == 0
-    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert set(JSON_KEYS) <= set(printed)
-    assert printed["planner"] == "fixed" and printed["duration_s"] > 3.0
-    assert printed["realtime_factor"] > 0 and isinstance(printed["walls_used"], list)
-    assert printed["centre_rmse_x_mm"] > 0
+    printed = json.loads(stdout.strip().splitlines()[-1])
     report = json.loads((out / "report.json").read_text())
-    assert report["run"]["scenario"] == "small" and report["series"]["t"]
-    assert report["rmse_x_mm"] == printed["rmse_x_mm"]
+    # --json prints the figures, and they are the report's
+    assert set(JSON_KEYS) <= set(printed)
+    assert {k: printed[k] for k in JSON_KEYS} == {k: report[k] for k in JSON_KEYS}
+    assert report["planner"] == "fixed" and report["duration_s"] > 3.0
+    assert 0.5 < report["realtime_factor"] < 8.0  # a 4x vehicle, followed by the loop
+    assert math.isfinite(report["rmse_x_mm"]) and report["rmse_x_mm"] > 0
+    assert math.isfinite(report["rmse_v_mm_s"]) and report["rmse_v_mm_s"] >= 0
+    # the room centre's error: the hidden space of SMALL, x 1.5, y 5.65, against the truth
+    truth = np.array(report["series"]["truth"], dtype=float)
+    ok = np.isfinite(np.array(report["series"]["estimate"], dtype=float)).all(1)
+    assert report["centre_rmse_x_mm"] == pytest.approx(1000 * np.sqrt(np.mean(np.sum(
+        (truth[ok, :2] - [1.5, 5.65]) ** 2, axis=1))))
+    assert all(isinstance(w, int) for w in report["walls_used"])
+    assert report["run"]["scenario"] == "small" and report["run"]["nlos_network"] == "loaded"
+    # landed and disarmed at the end, as the telemetry says
+    final = report["vehicle_final"]
+    assert not final["in_air"] and not final["armed"] and final["position"][2] < 0.1
+    # the outputs: plots (PNG), a self-contained HTML page, the MCAP recording
+    assert {"trajectory", "error", "floor_plan", "vio", "html"} <= set(report["outputs"])
+    for name in ("trajectory", "error", "floor_plan", "vio"):
+        assert cv2.imread(str(out / f"{name}.png")) is not None, name
+    page = (out / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == 4
+    assert not re.search(r'(src|href)="(?!data:)[^"#]', page)  # nothing outside the file
+    src = re.search(r'data:image/png;base64,([^"]+)"', page).group(1)
+    assert base64.b64decode(src)[:8] == b"\x89PNG\r\n\x1a\n"
+    rec = RecordingReader(out / "flight.mcap")
+    assert rec.complete and rec.summary["rmse_x_mm"] == report["rmse_x_mm"]
+    topics = rec.topics()
+    for topic in ("/camera/infra1/image_rect_raw/compressed",
+                  "/camera/color/image_raw/compressed", "/camera/imu", "/pathfinder/vio/pose",
+                  "/pathfinder/truth/pose", "/pathfinder/nlos/estimates",
+                  "/pathfinder/nlos/person_path", "/pathfinder/truth/person"):
+        assert topics[topic][1] > 0, topic
+    assert topics["/pathfinder/steps"][1] == report["frames"]
+    assert topics["/pathfinder/nlos/estimates"][1] == report["estimation_steps"]
+    # every IMU sample of the flown time, processed frames or not (200 Hz)
+    assert topics["/camera/imu"][1] >= 0.9 * 200 * report["series"]["t"][-1]
+    assert report["recording"]["file"] == "flight.mcap"
 
 
+def test_the_recorded_flight_replays_to_its_estimates(capsys, flight, tmp_path):
+    _, out, _ = flight
+    live = json.loads((out / "report.json").read_text())
+    assert main(["replay", str(out / "flight.mcap"), "--json", "--out", str(tmp_path)]) == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    again = json.loads((tmp_path / "report.json").read_text())
+    assert set(JSON_KEYS) <= set(printed) and printed["planner"] == "replay"
+    # the same steps through the same pipeline (VIO started where the flight's did)
+    assert again["frames"] == live["frames"]
+    assert again["series"]["t"] == live["series"]["t"]
+    est = np.array(again["series"]["estimate"], dtype=float)
+    np.testing.assert_allclose(est, np.array(live["series"]["estimate"], dtype=float),
+                               atol=1e-6)
+    assert again["rmse_x_mm"] == pytest.approx(live["rmse_x_mm"], abs=1e-3)
+    assert again["walls_used"] == live["walls_used"]
+    # and the same report files
+    assert {"trajectory", "error", "floor_plan", "html"} <= set(again["outputs"])
+    assert (tmp_path / "report.html").is_file()
+
+
+# ============================================================================ Ctrl-C
+def test_ctrl_c_lands_the_vehicle_and_keeps_the_recording(files, tmp_path):
+    out = tmp_path / "interrupted"
+    env = {**os.environ, "PYOPENGL_PLATFORM": "egl", "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "missions.cli.main", "fly",
+                             *flags(files, 69, out)], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    try:
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline:  # the vehicle is flying once it reached take-off
+            line = proc.stderr.readline()
+            if not line:
+                break
+            lines.append(line)
+            if "reached takeoff" in line:
+                break
+        assert any("reached takeoff" in x for x in lines), "".join(lines[-20:])
+        proc.send_signal(signal.SIGINT)
+        _, rest = proc.communicate(timeout=60.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, "".join(lines[-10:]) + rest
+    report = json.loads((out / "report.json").read_text())
+    assert report["interrupted"]
+    kinds = [e["kind"] for e in report["events"]]
+    assert kinds.index("interrupted") < kinds.index("landed")
+    final = report["vehicle_final"]
+    assert not final["in_air"] and not final["armed"]
+    # the recording is complete and readable, and says the same
+    rec = RecordingReader(out / "flight.mcap")
+    assert rec.complete and rec.summary["interrupted"]
+    logs = [m.message.msg for m in rec.messages(["/pathfinder/events"])]
+    assert any(x.startswith("interrupted") for x in logs)
+    assert any(x.startswith("landed: after the interruption: on the ground") for x in logs)
+    assert rec.topics()["/pathfinder/steps"][1] == report["frames"] > 0
+    assert not (out / "flight.mcap.part").exists()
+
+
+# ============================================================================ a video
+def side_by_side_video(path: Path, frames: int, fps: float) -> None:
+    """A textured fronto-parallel wall seen by a side-by-side stereo pair (8 px disparity),
+    drifting sideways."""
+    rng = np.random.default_rng(0)
+    tex = cv2.GaussianBlur((rng.random((200, 400)) * 255).astype(np.uint8), (5, 5), 0)
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (320, 120))
+    assert w.isOpened()
+    for k in range(frames):
+        left, right = tex[40:160, 20 + k:180 + k], tex[40:160, 28 + k:188 + k]
+        w.write(cv2.cvtColor(np.hstack([left, right]), cv2.COLOR_GRAY2BGR))
+    w.release()
+
+
+def test_a_stereo_video_flies_without_the_network_and_lands_when_it_ends(capsys, files,
+                                                                         tmp_path, monkeypatch):
+    video, config, out = tmp_path / "sbs.avi", tmp_path / "camera.toml", tmp_path / "video"
+    side_by_side_video(video, 60, 10.0)  # 6 s: it ends while the vehicle flies
+    config.write_text('[camera]\nlayout = "side_by_side"\nbaseline_m = 0.05\n')
+    # the shipped checkpoint is not there: a warning, then perception without the network
+    monkeypatch.setattr(fly_cli, "DEFAULT_CHECKPOINT", tmp_path / "absent.safetensors")
+    rc = main(["fly", "--json", "--speed", "4", "--instance", "70", "--camera", str(video),
+               "--config", str(config), "--mission", files["mission"], "--out", str(out)])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    assert "flying without the NLOS network" in captured.err
+    s = json.loads(captured.out.strip().splitlines()[-1])
+    assert s["run"]["nlos_network"] == "absent" and s["estimates"] == 0
+    assert s["rmse_x_mm"] is None and s["centre_rmse_x_mm"] is None  # no truth, no estimate
+    assert s["planner"] == "fixed"  # live frames: the mission as written
+    kinds = [e["kind"] for e in json.loads((out / "report.json").read_text())["events"]]
+    assert "source_ended" in kinds and kinds.index("source_ended") < kinds.index("landed")
+    assert not s["vehicle_final"]["in_air"]
+    # every frame of the file was read or skipped, none past its end
+    assert s["frames"] + s["frames_skipped"] == 60
+    assert s["vio"]["odometry_sent"] > 0  # VIO ran on the video's stereo pair
+    rec = RecordingReader(out / "flight.mcap")
+    topics = rec.topics()
+    assert topics["/camera/infra1/image_rect_raw/compressed"][1] == s["frames"]
+    assert "/pathfinder/truth/person" not in topics and "/sim/plane_ids" not in topics
+    img = next(rec.messages(["/camera/color/image_raw/compressed"])).message
+    assert cv2.imdecode(np.frombuffer(bytes(img.data), np.uint8), cv2.IMREAD_COLOR).shape == \
+        (120, 160, 3)
+
+
+# ============================================================================ the target
 @pytest.mark.slow
 @pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(),
                     reason=f"the shipped NLOS checkpoint {DEFAULT_CHECKPOINT} is not in this "
@@ -95,5 +303,5 @@ def test_the_default_mission_tracks_the_person_better_than_the_room_centre(capsy
                "--out", str(tmp_path)])
     assert rc == 0
     s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert s["scored_steps"] >= 10
+    assert s["run"]["nlos_network"] == "loaded" and s["scored_steps"] >= 10
     assert math.isfinite(s["rmse_x_mm"]) and s["rmse_x_mm"] < s["centre_rmse_x_mm"]

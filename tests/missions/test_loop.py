@@ -11,13 +11,12 @@ import numpy as np
 import pytest
 from test_sources_sim import SMALL
 
-from flight.geofence import Geofence
 from flight.links import api_url
 from flight.mission import load_mission
 from flight.sitl import SitlOptions, SitlVehicle
 from flight.vehicle import connect_vehicle
 from missions.errors import MissionsError
-from missions.loop import BuiltinSitl, ClosedLoop, LoopOptions, preflight_failures, rmse
+from missions.loop import BuiltinSitl, ClosedLoop, LoopOptions, rmse
 from missions.planner import MissionPilot
 from missions.sources.sim import SimSource, SimSourceOptions
 from perception.nlos.infer import NlosEstimator
@@ -171,13 +170,6 @@ def test_falling_behind_drops_vio_frames_but_no_estimation_step():
     assert loop._next_index(20) == 21   # within the lag allowance: every frame
 
 
-def _battery(world, fraction):
-    world.sitl.set_battery(fraction)
-    v = world.vehicle
-    v.wait_until(lambda: abs(v.latest().battery.remaining - fraction) < 0.05 or None, 10.0,
-                 "battery telemetry")
-
-
 def test_decimation_fits_the_load_and_keeps_estimation_frames():
     pipe = SimpleNamespace(next_estimation_t=None,
                            options=SimpleNamespace(estimation_rate_hz=2.0))
@@ -192,18 +184,6 @@ def test_decimation_fits_the_load_and_keeps_estimation_frames():
     vehicle.vehicle_time = 40.0  # at 4x only the estimation frames fit (0.2 x 4 = 0.8 s)
     loop._update_stride(time.monotonic() - 10.0, 0.0)
     assert loop.stride == 10 and loop._next_index(0) == 10
-
-
-def test_preflight_checks_name_what_fails(world):
-    assert preflight_failures(world.vehicle, world.mission) == []
-    _battery(world, 0.1)
-    try:
-        failures = preflight_failures(world.vehicle, world.mission)
-    finally:
-        _battery(world, 1.0)
-    assert any(f.startswith("battery") for f in failures)
-    no_fence = SimpleNamespace(geofence=Geofence())
-    assert any(f.startswith("geofence") for f in preflight_failures(world.vehicle, no_fence))
 
 
 def test_builtin_sitl_refuses_bad_options():
