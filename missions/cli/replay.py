@@ -13,7 +13,9 @@ are the same.
 - the pipeline's options are the recording's own (a PathFinder recording stores them), else
   the defaults; ``--config FILE`` (a ``[pipeline]`` section) and ``--pose``/``--planes``
   override them;
-- ``--checkpoint`` defaults to the recording's checkpoint if it exists, else the shipped one;
+- ``--checkpoint`` defaults to the recording's checkpoint if it exists, else the shipped one,
+  else -- as ``pathfinder fly`` -- perception runs without the network (a warning; no person
+  estimate);
 - ``--record`` also writes the replay's own recording (``replay.mcap``) to ``--out``.
 """
 
@@ -135,8 +137,9 @@ def _merge(base: dict, over: dict) -> dict:
     return out
 
 
-def checkpoint_path(args: argparse.Namespace, recorded: dict[str, Any]) -> Path:
-    """The checkpoint: the flag, else the recording's (if it exists), else the shipped one."""
+def checkpoint_path(args: argparse.Namespace, recorded: dict[str, Any]) -> Path | None:
+    """The checkpoint: the flag, else the recording's (if it exists), else the shipped one,
+    else None (no network)."""
     from missions.cli.fly import DEFAULT_CHECKPOINT
     from missions.errors import MissionsError
 
@@ -150,13 +153,13 @@ def checkpoint_path(args: argparse.Namespace, recorded: dict[str, Any]) -> Path:
         return Path(rec)
     if DEFAULT_CHECKPOINT.is_file():
         return DEFAULT_CHECKPOINT
-    raise MissionsError(f"no NLOS checkpoint: pass --checkpoint (the recording's {rec!r} and "
-                        f"the shipped {DEFAULT_CHECKPOINT} are not there)")
+    return None
 
 
 def replay(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
     """Replay one file as the flags say; returns the summary (report.json)."""
-    from missions.loop import ClosedLoop, LoopOptions
+    from missions.cli.fly import DEFAULT_CHECKPOINT
+    from missions.loop import ClosedLoop, LoopOptions, NoNetwork
     from missions.recording import McapRecorder, RecordingOptions
     from missions.recording_api import RecorderSet
     from missions.report import FloorPlan, ReportRecorder
@@ -170,13 +173,24 @@ def replay(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
         popts = pipeline_options(args, recorded)
         ckpt = checkpoint_path(args, recorded)
         out_dir = Path(args.out)
+        if ckpt is None:
+            say = status if status is not None else sys.stderr
+            say.write("pathfinder replay: warning: no NLOS checkpoint (neither --checkpoint, "
+                      f"the recording's, nor the shipped {DEFAULT_CHECKPOINT}): replaying "
+                      "without the network (VIO, relay walls and report; no person "
+                      "estimate)\n")
+            say.flush()
         if status is not None:
             status.write(f"pathfinder replay: {args.file}: {source.steps} camera steps "
                          f"({source.time_of(0):.2f}-{source.time_of(source.steps - 1):.2f} s)"
                          f", checkpoint {ckpt}\n")
             status.flush()
-        pipeline = PerceptionPipeline.from_checkpoint(source.rig, str(ckpt), popts,
-                                                      initial_pose=source.initial_pose)
+        if ckpt is None:
+            pipeline = PerceptionPipeline(source.rig, NoNetwork(), popts,
+                                          initial_pose=source.initial_pose)
+        else:
+            pipeline = PerceptionPipeline.from_checkpoint(source.rig, str(ckpt), popts,
+                                                          initial_pose=source.initial_pose)
         pipeline.warm_up()
         fp = recorded.get("floor_plan")
         floor = FloorPlan.from_dict(fp) if fp else None
@@ -185,7 +199,8 @@ def replay(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
             recorders.append(McapRecorder(out_dir, RecordingOptions(file_name="replay.mcap"),
                                           fp))
         recorders.append(ReportRecorder(out_dir, floor_plan=floor))
-        run_options = {"replay": str(args.file), "checkpoint": str(ckpt),
+        run_options = {"replay": str(args.file), "checkpoint": None if ckpt is None else str(ckpt),
+                       "nlos_network": "absent" if ckpt is None else "loaded",
                        "recorded": {k: (recorded.get("options") or {}).get(k)
                                     for k in ("scenario", "seed", "mission")}}
         loop = ClosedLoop(ReplayClock(source), source, pipeline, ReplayPilot(source),
@@ -194,7 +209,7 @@ def replay(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
                           # never behind, it only runs as fast as perception does
                           LoopOptions(ground_s=0.0, vision_odometry=False, decimate=False,
                                       flight_timeout_s=1e12, max_lag_frames=1_000_000),
-                          status, run_options)
+                          status, run_options, source.initial_pose)
         summary = loop.run()
         summary["replay"] = {"file": str(args.file), "steps": source.steps,
                              "recorded_planner": recorded.get("planner")}
