@@ -1,7 +1,7 @@
 # Quick start: `make run` (the main job on the built-in defaults), `make test` (the whole suite).
 VENV ?= .venv
 PF := $(VENV)/bin/pathfinder
-OUT ?= out/demo
+OUT ?= out/fly
 
 .PHONY: setup run test lint bench clean
 
@@ -9,7 +9,7 @@ setup:
 	@scripts/bootstrap.sh
 
 run: setup
-	$(PF) demo --out $(OUT)
+	$(PF) fly --out $(OUT)
 
 test: setup
 	PYOPENGL_PLATFORM=egl $(VENV)/bin/python -m pytest -n 2 -q
