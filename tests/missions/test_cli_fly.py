@@ -208,11 +208,32 @@ def test_the_recorded_flight_replays_to_its_estimates(capsys, flight, tmp_path):
 
 
 # ============================================================================ Ctrl-C
+def side_by_side_video(path: Path, frames: int, fps: float) -> None:
+    """A textured fronto-parallel wall seen by a side-by-side stereo pair (8 px disparity),
+    drifting sideways."""
+    rng = np.random.default_rng(0)
+    tex = cv2.GaussianBlur((rng.random((200, 400)) * 255).astype(np.uint8), (5, 5), 0)
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (320, 120))
+    assert w.isOpened()
+    for k in range(frames):
+        left, right = tex[40:160, 20 + k:180 + k], tex[40:160, 28 + k:188 + k]
+        w.write(cv2.cvtColor(np.hstack([left, right]), cv2.COLOR_GRAY2BGR))
+    w.release()
+
+
 def test_ctrl_c_lands_the_vehicle_and_keeps_the_recording(files, tmp_path):
-    out = tmp_path / "interrupted"
+    # The built-in SITL flies; the camera is a stereo video, so the process does not spend
+    # its time building the simulated room (the loop is the same; the in-process Ctrl-C test
+    # in test_loop.py flies the simulator's cameras)
+    out, video = tmp_path / "interrupted", tmp_path / "sbs.avi"
+    side_by_side_video(video, 150, 10.0)  # 15 s: longer than the flight until Ctrl-C
+    config = tmp_path / "fly.toml"
+    config.write_text('[camera]\nlayout = "side_by_side"\n[report]\nplots = false\n')
     env = {**os.environ, "PYOPENGL_PLATFORM": "egl", "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "missions.cli.main", "fly",
-                             *flags(files, 69, out)], cwd=ROOT, env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "missions.cli.main", "fly", "--speed", "4",
+                             "--instance", "69", "--camera", str(video), "--config",
+                             str(config), "--mission", files["mission"], "--checkpoint",
+                             files["checkpoint"], "--out", str(out)], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     lines: list[str] = []
     try:
@@ -246,20 +267,7 @@ def test_ctrl_c_lands_the_vehicle_and_keeps_the_recording(files, tmp_path):
     assert any(x.startswith("landed: after the interruption: on the ground") for x in logs)
     assert rec.topics()["/pathfinder/steps"][1] == report["frames"] > 0
     assert not (out / "flight.mcap.part").exists()
-
-
-# ============================================================================ a video
-def side_by_side_video(path: Path, frames: int, fps: float) -> None:
-    """A textured fronto-parallel wall seen by a side-by-side stereo pair (8 px disparity),
-    drifting sideways."""
-    rng = np.random.default_rng(0)
-    tex = cv2.GaussianBlur((rng.random((200, 400)) * 255).astype(np.uint8), (5, 5), 0)
-    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (320, 120))
-    assert w.isOpened()
-    for k in range(frames):
-        left, right = tex[40:160, 20 + k:180 + k], tex[40:160, 28 + k:188 + k]
-        w.write(cv2.cvtColor(np.hstack([left, right]), cv2.COLOR_GRAY2BGR))
-    w.release()
+    assert (out / "report.html").is_file() and "trajectory" not in report["outputs"]
 
 
 def test_a_stereo_video_flies_without_the_network_and_lands_when_it_ends(capsys, files,
