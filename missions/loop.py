@@ -542,7 +542,8 @@ def run_flight(vehicle: Any, source: SensorSource, mission: Any, estimator: Any,
 
     state = vehicle.latest()
     initial = None if state is None else state.world_from_body
-    pipeline = PerceptionPipeline(source.rig, estimator, config.pipeline, initial_pose=initial)
+    pipeline = PerceptionPipeline(source.rig, estimator, with_hidden_centre(
+        config.pipeline, source.info.hidden_centre_xy), initial_pose=initial)
     pipeline.warm_up()
     if config.planner.kind == "active":
         if planner is None:
@@ -558,6 +559,18 @@ def run_flight(vehicle: Any, source: SensorSource, mission: Any, estimator: Any,
     loop = ClosedLoop(vehicle, source, pipeline, pilot, recorder, config.loop, status,
                       run_options, initial)
     return loop.run()
+
+
+def with_hidden_centre(options: Any, centre_xy: F64 | None) -> Any:
+    """The pipeline's options with the hidden space's floor centre (the source's: the scene's
+    in simulation) as the NLOS stage's prior, where the options have that field
+    (``nlos.hidden_center``) and it was not set; else the options unchanged."""
+    nlos = options.nlos
+    if centre_xy is None or "hidden_center" not in type(nlos).model_fields or \
+            getattr(nlos, "hidden_center", None) is not None:
+        return options
+    c = (float(centre_xy[0]), float(centre_xy[1]))
+    return options.model_copy(update={"nlos": nlos.model_copy(update={"hidden_center": c})})
 
 
 class NoNetwork:

@@ -196,3 +196,16 @@ def test_rmse_of_a_constant_offset():
     b = np.tile([0.3, 0.4], (4, 1))
     assert rmse(a, b) == pytest.approx(0.5)
     assert math.isnan(rmse(np.zeros((0, 2)), np.zeros((0, 2))))
+
+
+def test_the_hidden_space_centre_becomes_the_nlos_prior_unless_set():
+    from missions.loop import with_hidden_centre
+    from perception.pipeline import NlosStageOptions
+
+    if "hidden_center" not in NlosStageOptions.model_fields:
+        pytest.skip("this checkout's NLOS stage has no hidden_center prior")
+    o = with_hidden_centre(PipelineOptions(), np.array([1.5, 5.65]))
+    assert o.nlos.hidden_center == (1.5, 5.65)
+    mine = PipelineOptions.model_validate({"nlos": {"hidden_center": [0.0, 4.0]}})
+    assert with_hidden_centre(mine, np.array([1.5, 5.65])).nlos.hidden_center == (0.0, 4.0)
+    assert with_hidden_centre(PipelineOptions(), None).nlos.hidden_center is None
