@@ -33,6 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         t.add_argument("--batch-size", type=int, help="windows per step (16)")
         t.add_argument("--seq-len", type=int, help="steps per window (1; PAC-Net 12)")
         t.add_argument("--lr", type=float, help="peak learning rate (1e-3)")
+        t.add_argument("--weight-decay", type=float, help="AdamW weight decay (1e-4)")
+        t.add_argument("--dropout", type=float, help="dropout before the output layers (0.2)")
         t.add_argument("--seed", type=int, help="seed of the split, order and init (0)")
         t.add_argument("--val-fraction", type=float, help="episodes held out (0.15)")
         t.add_argument("--max-episodes", type=int, help="use only the first N episodes")
@@ -80,11 +82,13 @@ def run_train(args: argparse.Namespace) -> int:
             raise MissionsError(f"--{flag.replace('_', '-')} must be at least 1, got {v}")
     if not Path(args.data).is_dir():
         raise MissionsError(f"--data {args.data}: no such data set directory")
-    model = {k: getattr(args, k) for k in ("width", "hidden") if getattr(args, k) is not None}
+    model = {k: getattr(args, k) for k in ("width", "hidden", "dropout")
+             if getattr(args, k) is not None}
     if args.input_size is not None:
         model["input_size"] = (args.input_size, args.input_size)
     kw = {k: getattr(args, k) for k in ("epochs", "batch_size", "seq_len", "lr", "seed",
-                                         "val_fraction", "max_episodes", "threads")
+                                         "val_fraction", "max_episodes", "threads",
+                                         "weight_decay")
           if getattr(args, k) is not None}
     try:
         topts = BaselineTrainOptions(name=args.baseline, data=Path(args.data),

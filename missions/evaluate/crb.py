@@ -13,7 +13,8 @@ model (shot, read, quantisation noise), counting the relay-wall pixels. Per tria
   when the frames carry little information (it is then biased toward the room), but not this.
 
 The exposure is the one the rig meters on the episode's first frame (t = 0), as the generator's
-auto-exposure did. Frames are evaluated on a coarse ``resolution`` grid of the same camera
+auto-exposure did; when the camera is replayed from the episode's stored poses (the rebuilt
+trajectory differs, see missions/evaluate/rigs.py) it is metered on the first stored step. Frames are evaluated on a coarse ``resolution`` grid of the same camera
 (scaled by the pixel-count ratio; agreement measured in tests/sim/test_crb.py).
 """
 
@@ -49,15 +50,34 @@ def bayesian_bound(fims: list[F64], prior_info: NDArray | None) -> float | None:
     return math.sqrt(float(np.mean([np.trace(np.linalg.inv(F + J)) for F in fims])))
 
 
-def trial_bound(rig, episode: int, times: list[float], resolution: tuple[int, int] | None,
-                prior_info: NDArray | None = None) -> TrialBound:
-    """The bounds of one trial at ``times`` (s) of its rig."""
+def _frame(rig, t: float, cam, exposure_s: float | None, pose: NDArray | None):
+    """``sim.crb.frame_fisher`` at time ``t``, with the colour camera at ``pose`` if given."""
     from sim import crb
 
+    if pose is None:
+        return crb.frame_fisher(rig, t, sample_camera=cam, exposure_s=exposure_s)
+    o = crb.CrbOptions()
+    jac = crb.texture_jacobian(rig.transport, rig.person.pose(t), o.step_m)
+    return crb.view_fisher(rig.scene, rig.transport, rig.renderer, rig.color_sensor,
+                           np.asarray(pose, np.float64), jac, cam, exposure_s, rig.detail, o, t)
+
+
+def trial_bound(rig, episode: int, times: list[float], resolution: tuple[int, int] | None,
+                prior_info: NDArray | None = None, poses: list[NDArray] | None = None
+                ) -> TrialBound:
+    """The bounds of one trial at ``times`` (s) of its rig; ``poses`` (one colour-camera
+    ``world_from_camera`` per time, e.g. the episode's stored ones) replace the rig's camera
+    trajectory, and the exposure is then metered at the first of them (the t = 0 frame the
+    generator metered on is not stored)."""
     cam = rig.color_camera.scaled(*resolution) if resolution else None
-    first = crb.frame_fisher(rig, 0.0, sample_camera=cam)  # the episode's metered exposure
-    frames = [crb.frame_fisher(rig, float(t), sample_camera=cam, exposure_s=first.exposure_s)
-              for t in times]
+    if poses is not None and len(poses) != len(times):
+        raise ValueError(f"{len(poses)} poses for {len(times)} times")
+    if poses is None:
+        first = _frame(rig, 0.0, cam, None, None)  # the episode's metered exposure
+    else:
+        first = _frame(rig, float(times[0]), cam, None, poses[0])
+    frames = [_frame(rig, float(t), cam, first.exposure_s, None if poses is None else poses[k])
+              for k, t in enumerate(times)]
     fims = [f.fim for f in frames]
     bounds = [f.crb_m for f in frames]
     finite = [b for b in bounds if math.isfinite(b)]
@@ -76,10 +96,14 @@ def prior_information(positions: list[NDArray]) -> F64:
     return np.linalg.inv(cov + 1e-9 * np.eye(2))
 
 
+def pick_steps(n: int, frames: int) -> list[int]:
+    """``frames`` step indices spread evenly over a trial of ``n`` steps (all if fewer)."""
+    if frames >= n:
+        return list(range(n))
+    return np.unique(np.linspace(0, n - 1, frames).round().astype(int)).tolist()
+
+
 def pick_times(t: NDArray, frames: int) -> list[float]:
     """``frames`` step times spread evenly over a trial (all if it has fewer)."""
     t = np.asarray(t, np.float64)
-    if frames >= len(t):
-        return t.tolist()
-    idx = np.unique(np.linspace(0, len(t) - 1, frames).round().astype(int))
-    return t[idx].tolist()
+    return t[pick_steps(len(t), frames)].tolist()

@@ -20,6 +20,12 @@ those per-plane estimates (``perception.fusion``):
   splits "fusion better than averaging" into the combination and the tracking;
 - ``planes_k``: ``ours`` fed only the ``k`` largest planes (the paper's planes figure).
 
+The hidden room's centre (``room_center`` of the episode, what a floor plan gives) is handed to
+the network per trial: a ``center_offset`` network predicts the person's offset from it (a
+zero output is then the room-centre reference), as the learned baselines do (their target is
+``(X - room_centre) / room_size``, perception.baselines.frames), so every learned method gets
+the same information about the room.
+
 A step before the first estimate (or with no usable plane before the track starts) answers
 the hidden room's centre with zero velocity, so every method is scored on every step.
 """
@@ -72,6 +78,10 @@ def planes_variant(k: int) -> Variant:
 
 def plane_estimates(estimator: Any, episode: EvalEpisode) -> list[list[PlaneEstimate]]:
     """The network's estimates for every usable plane of every step, largest first."""
+    if hasattr(estimator, "set_hidden_center"):
+        # a ``center_offset`` network predicts the offset from the hidden room's centre, which
+        # the episode records (the scene's floor plan gives it at run time); others ignore it
+        estimator.set_hidden_center(episode.room_center)
     usable = [[p for p in step if estimator.usable(p)] for step in episode.planes]
     out: list[list[PlaneEstimate]] = [[] for _ in usable]
     order = [s for s, step in enumerate(usable) if step]

@@ -11,6 +11,15 @@ whose sha256 may differ from the recorded one when the simulator gained options 
 truth (the person's position and the camera's pose at every step): a mismatch (the generator,
 the simulator or the scenario changed since the data set was written) raises
 ``EpisodeRebuildError`` instead of bounding another trial.
+
+The camera is the exception: a data set's episode stores the colour camera's pose at every
+step, and the Fisher information of a frame needs only that pose, the room and the person. So
+when the rebuilt camera trajectory no longer matches the stored poses (the trajectory
+generator changed since, as it did between the held-out set's writing and now), the bound is
+evaluated at the stored poses (``camera_error`` tells which; the runner records it) instead of
+dropping the trial. The person and the room must still match (``check_truth``).
+The sensor's read noise is the episode's recorded ``meta.read_noise_e`` where present (it is
+drawn after the trajectory options, whose draws may change with the generator).
 """
 
 from __future__ import annotations
@@ -75,6 +84,11 @@ class RigBuilder:
                                   "checked against its stored truth")
         self.cache = ds._CACHE  # the generator's own (one-room) cache
 
+    def _flight_scene(self, scene: Any) -> Any:
+        """The scene as the generator's trajectory sees it (older generators: the scene)."""
+        f = getattr(self.ds, "flight_scene", None)
+        return f(scene) if f is not None else scene
+
     def rig(self, index: int, meta: dict[str, Any]) -> Any:
         """Episode ``index``'s ``SimRig`` (as ``missions.dataset._render_attempt`` built it)."""
         from sim import world
@@ -92,11 +106,12 @@ class RigBuilder:
         motion = ds.MOTIONS[int(choice.choice(len(ds.MOTIONS), p=opts.motion.probabilities()))]
         traj_opts = ds._trajectory_options(self.base, motion, choice)
         read_noise = float(choice.uniform(*opts.read_noise_e))
+        read_noise = float(meta.get("read_noise_e", read_noise))  # as recorded
         sensor = sc.sensor.model_copy(update={"color": sc.sensor.color.model_copy(
             update={"read_noise_e": read_noise})})
         path = make_path(scene, sc.path, world.rng_for(ep_seed, world.STREAM_PATH))
         person = Person(path, sc.person, world.rng_for(ep_seed, world.STREAM_PERSON))
-        trajectory = make_trajectory(scene, traj_opts, sc.duration,
+        trajectory = make_trajectory(self._flight_scene(scene), traj_opts, sc.duration,
                                      world.rng_for(ep_seed, world.STREAM_TRAJECTORY))
         if meta.get("episode_seed") not in (None, ep_seed) or \
                 meta.get("motion") not in (None, motion):
@@ -116,8 +131,14 @@ def check_truth(rig: Any, t: np.ndarray, position: np.ndarray, index: int,
         raise EpisodeRebuildError(f"episode {index}: the rebuilt person is {err:.3f} m off the "
                                   "stored trajectory (the generator changed since)")
     if world_from_camera is not None:
-        cams = np.array([rig.camera_poses(float(x))["color"] for x in t])
-        err = float(np.max(np.abs(cams - np.asarray(world_from_camera))))
+        err = camera_error(rig, t, world_from_camera)
         if not err <= tol_m:
             raise EpisodeRebuildError(f"episode {index}: the rebuilt camera is {err:.3f} off "
                                       "the stored poses (the generator changed since)")
+
+
+def camera_error(rig: Any, t: np.ndarray, world_from_camera: np.ndarray) -> float:
+    """Largest element-wise difference between the rig's colour-camera poses at ``t`` and the
+    stored ``world_from_camera`` (S, 4, 4)."""
+    cams = np.array([rig.camera_poses(float(x))["color"] for x in t])
+    return float(np.max(np.abs(cams - np.asarray(world_from_camera))))

@@ -25,12 +25,13 @@ from missions.evaluate import methods, schema
 from missions.evaluate.episodes import MOTION_SUBSETS, eval_entries, iter_episodes
 from missions.evaluate.metrics import TrialErrors, mean_std, method_summary, trial_errors
 from perception.config import Options
+from perception.nlos.checkpoints import DEFAULT_CHECKPOINT as _NLOS_DEFAULT
 
 log = logging.getLogger(__name__)
 
 ROOT = Path(__file__).resolve().parents[2]
-#: The shipped NLOS-Patch model (the data set engineer's small checkpoint).
-DEFAULT_CHECKPOINT = ROOT / "perception" / "nlos" / "checkpoints" / "small.safetensors"
+#: The shipped NLOS-Patch model (the NLOS package's small checkpoint).
+DEFAULT_CHECKPOINT = _NLOS_DEFAULT
 #: Where the shipped baseline weights live (``<name>.safetensors``).
 DEFAULT_BASELINE_DIR = ROOT / "perception" / "baselines" / "weights"
 
@@ -180,7 +181,7 @@ def evaluate(opts: EvalOptions) -> tuple[dict[str, Any], Trajectories]:
 def _bounds(opts: EvalOptions, manifest: dict[str, Any], entries: list[dict[str, Any]],
             tr: Trajectories) -> tuple[dict[str, Any], Any, Any]:
     """The CRB and Bayesian bound of every trial (skipped when crb_frames is 0)."""
-    from missions.evaluate.rigs import EpisodeRebuildError, RigBuilder, check_truth
+    from missions.evaluate.rigs import EpisodeRebuildError, RigBuilder, camera_error, check_truth
 
     info: dict[str, Any] = {"frames_per_trial": opts.crb_frames,
                             "resolution": list(opts.crb_resolution or []) or "full",
@@ -201,6 +202,7 @@ def _bounds(opts: EvalOptions, manifest: dict[str, Any], entries: list[dict[str,
     prior = crb_mod.prior_information(list(tr.truth.values()))
     info["prior_std_m"] = np.sqrt(np.diag(np.linalg.inv(prior))).tolist()
     crbs, bcrbs = [], []
+    replayed: list[int] = []
     root = Path(opts.data)
     for e in entries:
         index = int(e["index"])
@@ -209,10 +211,15 @@ def _bounds(opts: EvalOptions, manifest: dict[str, Any], entries: list[dict[str,
                 meta = json.loads(f.attrs.get("meta", "{}"))
                 cams = f["steps/world_from_camera"][:]
             rig = builder.rig(index, meta)
-            check_truth(rig, tr.t[index], tr.truth[index], index, cams)
-            b = crb_mod.trial_bound(rig, index, crb_mod.pick_times(tr.t[index], opts.crb_frames),
+            check_truth(rig, tr.t[index], tr.truth[index], index)  # the person, the room
+            steps = crb_mod.pick_steps(len(tr.t[index]), opts.crb_frames)
+            poses = None
+            if not camera_error(rig, tr.t[index], cams) <= 1e-3:
+                poses = [cams[k] for k in steps]  # the trajectory generator changed since
+                replayed.append(index)
+            b = crb_mod.trial_bound(rig, index, [float(tr.t[index][k]) for k in steps],
                                     tuple(opts.crb_resolution) if opts.crb_resolution else None,
-                                    prior)
+                                    prior, poses)
         except EpisodeRebuildError as err:
             info["errors"].append(str(err))
             continue
@@ -223,6 +230,12 @@ def _bounds(opts: EvalOptions, manifest: dict[str, Any], entries: list[dict[str,
                                   "Fisher information (no relay wall in view)")
         crbs.append(b.crb_m)
         bcrbs.append(b.bcrb_m)
+    info["camera_replayed"] = replayed
+    if replayed:
+        info["errors"].append(f"{len(replayed)} trials: the rebuilt camera trajectory differs "
+                              "from the stored poses (the generator changed since); their "
+                              "bound is evaluated at the stored poses, exposure metered on the "
+                              "first stored step")
     return info, mean_std(crbs, 1000.0), mean_std(bcrbs, 1000.0)
 
 

@@ -103,6 +103,12 @@ def targets(doc: dict[str, Any]) -> dict[str, Any]:
     if ours is not None and crb:
         r = ours / crb["mean"] if crb["mean"] > 0 else math.inf
         out.update(ours_over_crb=r, within_2x_crb=bool(r <= 2.0))
+        centre = _mean(doc, "room_centre")
+        if centre is not None:
+            # A frame-wise bound above the room-centre error says the frames alone carry less
+            # information than knowing the room: any answer near the centre is then "within"
+            # it, and only the Bayesian bound (room prior) measures how close a tracker gets.
+            out["crb_above_room_centre"] = bool(crb["mean"] > centre)
     bcrb = doc.get("bcrb_x_mm")
     if ours is not None and bcrb:
         out.update(ours_over_bcrb=ours / bcrb["mean"] if bcrb["mean"] > 0 else math.inf)

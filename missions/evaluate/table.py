@@ -99,6 +99,10 @@ def targets_lines(doc: dict[str, Any]) -> str:
     if "ours_over_crb" in t:
         out.append(f"- ours / CRB: {t['ours_over_crb']:.2f} (target <= 2: "
                    f"{'met' if t['within_2x_crb'] else 'MISSED'})")
+    if t.get("crb_above_room_centre"):
+        out.append("  (the frame-wise CRB exceeds the room-centre RMSE: the frames carry less "
+                   "information than the room prior, so this target is met by any answer near "
+                   "the centre; the Bayesian bound is the meaningful limit)")
     if "ours_over_bcrb" in t:
         out.append(f"- ours / Bayesian bound: {t['ours_over_bcrb']:.2f}")
     for k, v in (t.get("ablations") or {}).items():

@@ -5,6 +5,12 @@ per step. Frames are read as float32 in [0, 1] (8-bit codes / 255; floats as sto
 area-averaged to the model's input size (which averages the sensor noise too). Targets are the
 person's floor position in normalised room units, ``(X - room_centre) / room_size`` (the paper
 normalises positions by the room size; the room is the hidden space of the episode's scene).
+This is the NLOS network's ``center_offset`` parametrisation in world axes: both predict the
+person's offset from the hidden room's centre (which each episode records and a floor plan
+gives at run time), so a zero output is the room-centre reference for both, and training starts
+there (``BaselineTrainOptions.zero_init_output``). The network's offset is expressed in each
+plane's frame because it reads one plane at a time; a full frame has no plane, so the world
+axes are the baselines' frame (a rotation, the same information).
 """
 
 from __future__ import annotations

@@ -34,6 +34,10 @@ class He2022Net(FrameBaseline):
             nn.Flatten(), nn.Linear(flat, 2 * h), nn.ReLU(inplace=True), nn.Dropout(opts.dropout),
             nn.Linear(2 * h, h), nn.ReLU(inplace=True), nn.Linear(h, 2))
 
+    def output_layer(self) -> nn.Linear:
+        """The last fully connected layer."""
+        return self.fc[-1]
+
     def frame_forward(self, x: torch.Tensor) -> torch.Tensor:
         """``N C H W`` -> ``N 2``."""
         return self.fc(self.features(x))

@@ -66,6 +66,20 @@ class FrameBaseline(nn.Module):
         """Standardised frames ``N C H W`` -> positions ``N 2`` (per-frame models)."""
         raise NotImplementedError
 
+    def output_layer(self) -> nn.Linear:
+        """The last linear layer (its output is the normalised position)."""
+        raise NotImplementedError
+
+    def zero_output(self) -> None:
+        """Make the network answer 0 -- the room centre -- whatever it reads (training starts
+        from the reference it must beat; the earlier layers still learn, since the output
+        layer's gradient is not zero)."""
+        layer = self.output_layer()
+        with torch.no_grad():
+            layer.weight.zero_()
+            if layer.bias is not None:
+                layer.bias.zero_()
+
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         """``B T C H W`` in [0, 1] -> normalised floor positions ``B T 2``."""
         return self.per_frame(frames)

@@ -67,6 +67,9 @@ class BaselineTrainOptions(Options):
     progress: bool = True
     #: Architecture overrides (e.g. {"width": 8}).
     model: dict = pydantic.Field(default_factory=dict)
+    #: Start from the room-centre predictor (output layer zeroed): the same starting point as
+    #: a ``center_offset`` NLOS network, whose zero output is the room centre too.
+    zero_init_output: bool = True
 
     def window(self) -> int:
         """The training window length for this model."""

@@ -58,6 +58,10 @@ class PacNet2023(FrameBaseline):
         self.decoder = nn.Sequential(nn.Linear(h, h // 2), nn.ReLU(inplace=True),
                                      nn.Linear(h // 2, 2))
 
+    def output_layer(self) -> nn.Linear:
+        """The decoder's last layer."""
+        return self.decoder[-1]
+
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         """``B T C H W`` in [0, 1] -> ``B T 2``; the state starts at zero at ``t = 0``."""
         b, t = frames.shape[:2]

@@ -30,6 +30,10 @@ class Tancik2018Net(FrameBaseline):
         self.drop = nn.Dropout(opts.dropout)
         self.head = nn.Linear(chans[-1], 2)
 
+    def output_layer(self) -> nn.Linear:
+        """The regression head."""
+        return self.head
+
     def frame_forward(self, x: torch.Tensor) -> torch.Tensor:
         """``N C H W`` -> ``N 2``."""
         return self.head(self.drop(self.features(x).mean((2, 3))))

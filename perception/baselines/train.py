@@ -98,6 +98,8 @@ def train_baseline(topts: BaselineTrainOptions) -> dict[str, Any]:
     if channels != opts.channels:
         opts = opts.model_copy(update={"channels": int(channels)})
     net = build_baseline(opts)
+    if topts.zero_init_output:
+        net.zero_output()
     stats = frame_statistics(train_eps)
     with torch.no_grad():
         net.in_mean.copy_(torch.from_numpy(stats["mean"]))

@@ -64,6 +64,12 @@ def test_targets_are_read_from_the_document():
     assert a["all_planes_better_than_one"] is True
     assert a["with_velocity_better_than_without"] is False
     assert a["fusion_better_than_averaging"] is True
+    assert t["crb_above_room_centre"] is False  # 8 mm against 2 m: the bound is informative
+    doc = _doc()
+    doc["crb_x_mm"] = {"mean": 3000.0, "std": 1.0}  # frames know less than the room prior
+    doc["targets"] = schema.targets(doc)
+    assert doc["targets"]["within_2x_crb"] is True and doc["targets"]["crb_above_room_centre"]
+    assert "exceeds the room-centre RMSE" in table.targets_lines(doc)
 
 
 def test_schema_names_what_is_wrong():

@@ -115,3 +115,28 @@ def test_crb_command(tiny, capsys):
     assert "field 'duration'" in capsys.readouterr().err
     assert main(["sim", "crb", "--scenario", scen, "--frames", "2", "--resolution", "wide"]) == 2
     assert "--resolution" in capsys.readouterr().err
+
+
+def test_the_bound_at_replayed_camera_poses_is_the_rigs_own(tiny):
+    from missions.evaluate.crb import trial_bound
+    from missions.evaluate.rigs import camera_error
+
+    m = read_manifest(tiny["data"])
+    with h5py.File(tiny["data"] / "episodes" / "ep-000001.h5", "r") as f:
+        meta = json.loads(f.attrs["meta"])
+        t, cam = f["steps/t"][:], f["steps/world_from_camera"][:]
+    rig = RigBuilder(m["config"]).rig(1, meta)
+    assert camera_error(rig, t, cam) < 1e-9
+    assert camera_error(rig, t, cam + 0.01) == pytest.approx(0.01)
+    times = [0.0, float(t[-1])]
+    own = trial_bound(rig, 1, times, (32, 24))
+    poses = [rig.camera_poses(x)["color"] for x in times]
+    replayed = trial_bound(rig, 1, times, (32, 24), poses=poses)
+    assert math.isfinite(own.crb_m) and replayed.crb_m == pytest.approx(own.crb_m, rel=1e-9)
+    # another viewpoint is another bound: the poses are really used
+    moved = [p.copy() for p in poses]
+    for p in moved:
+        p[:3, 3] += p[:3, :3] @ np.array([0.0, 0.0, -0.5])  # 0.5 m back along the view axis
+    assert trial_bound(rig, 1, times, (32, 24), poses=moved).crb_m != pytest.approx(own.crb_m)
+    with pytest.raises(ValueError, match="poses for"):
+        trial_bound(rig, 1, times, (32, 24), poses=poses[:1])

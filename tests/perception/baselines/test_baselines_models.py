@@ -89,3 +89,35 @@ def test_finite_difference_velocity_is_exact_for_uniform_motion():
     t = np.arange(6) * 0.5
     p = np.stack([1.0 + 0.8 * t, 2.0 - 0.3 * t], 1)
     assert np.allclose(finite_difference_velocity(t, p), [[0.8, -0.3]] * 6)
+
+
+@pytest.mark.parametrize("name", LEARNED)
+def test_zeroed_output_is_the_room_centre_and_still_learns(name):
+    torch.manual_seed(0)
+    net = build_baseline(BaselineNetOptions(name=name, **SMALL))
+    net.zero_output()
+    x = torch.rand(2, 3, 3, 16, 16)
+    assert torch.equal(net.eval()(x), torch.zeros(2, 3, 2))  # decodes to the room centre
+    net.train()
+    opt = torch.optim.SGD(net.parameters(), lr=0.1)
+    torch.nn.functional.mse_loss(net(x), torch.full((2, 3, 2), 0.3)).backward()
+    opt.step()
+    y = net.eval()(x)
+    assert (y > 0).all() and not torch.allclose(y[0], y[1])  # moves, and reads the frames
+
+
+def test_shipped_weights_load_and_read_the_data_sets_frames():
+    from missions.evaluate.runner import DEFAULT_BASELINE_DIR
+
+    total = 0
+    for name in LEARNED:
+        path = DEFAULT_BASELINE_DIR / f"{name}.safetensors"
+        net, config = load_baseline(path)  # format, version and checksum verified
+        total += path.stat().st_size
+        assert config["model"]["name"] == name and net.opts.input_size == (64, 64)
+        # trained with the centre-offset target: a validation RMSE below the room centre's
+        m = config["metrics"]
+        assert m["val_rmse_x_m"] < m["val_centre_rmse_x_m"]
+        y = predict_normalised(net, np.full((3, 64, 64, 3), 0.4, np.float32))
+        assert y.shape == (3, 2) and np.isfinite(y).all()
+    assert total < 10e6  # shipped small
