@@ -66,6 +66,9 @@ class NlosStageOptions(Options):
     infer: InferOptions = InferOptions(threads=1)
     #: Planes per step fed to the network; None: the checkpoint's ``planes_per_step``.
     planes_per_step: int | None = pydantic.Field(None, ge=1, le=64)
+    #: World (x, y) of the hidden space's centre (m), from the scene / floor plan: the prior a
+    #: ``center_offset`` network predicts offsets from (None: the checkpoint's own fallback).
+    hidden_center: tuple[float, float] | None = None
 
 
 class PipelineOptions(Options):
@@ -143,6 +146,8 @@ class PerceptionPipeline:
         if per_step is None:
             per_step = int(getattr(getattr(estimator, "opts", None), "planes_per_step", 3))
         self.planes_per_step = per_step
+        if o.nlos.hidden_center is not None and hasattr(estimator, "set_hidden_center"):
+            estimator.set_hidden_center(o.nlos.hidden_center)
         self._next_estimation: float | None = None
         self.last_person: PersonEstimate | None = None
         self.last_pose: PoseEstimate | None = None

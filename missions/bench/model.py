@@ -112,8 +112,11 @@ def score(estimator: Any, root: Path, batch: int = 16) -> dict[str, Any]:
         keep = [(i, s) for i, s in zip(chunk, steps, strict=True) if s]
         if not keep:
             continue
+        # Each step's hidden space (its episode's room centre): the prior a center_offset
+        # model reads, as the scene gives it at run time.
+        centers = np.array([ds.room_center[ds.items[i][0]] for i, _ in keep], float)
         t0 = time.perf_counter()
-        out = estimator.estimate_steps([s for _, s in keep])
+        out = estimator.estimate_steps([s for _, s in keep], hidden_center=centers)
         seconds += time.perf_counter() - t0
         for (i, planes), ests in zip(keep, out, strict=True):
             episode, step, _ = ds.items[i]

@@ -648,14 +648,19 @@ def collate(samples: Sequence[StepSample], norm: Normalisation, max_tokens: int 
     cen = np.concatenate([s.center if s.center is not None else
                           np.full_like(s.position, np.nan) for s in samples])
     step = np.repeat(np.arange(len(samples)), [len(s.planes) for s in samples])
-    return TrainBatch(pack(planes, max_tokens),
-                      torch.as_tensor(norm.encode_position(pos), dtype=torch.float32),
+    packed = pack(planes, max_tokens)
+    if np.isfinite(cen).all():
+        packed = packed.with_prior(norm.prior_features(cen))
+    elif norm.relative_to_center:
+        raise DatasetError("centre-relative targets need every episode's room_center")
+    return TrainBatch(packed,
+                      torch.as_tensor(norm.encode_position(pos, cen), dtype=torch.float32),
                       torch.as_tensor(norm.encode_velocity(vel), dtype=torch.float32),
-                      torch.as_tensor(norm.encode_position(cen), dtype=torch.float32),
+                      torch.as_tensor(norm.encode_position(cen, cen), dtype=torch.float32),
                       torch.as_tensor(step), len(samples))
 
 
-def normalisation_from(ds: NlosStepDataset) -> Normalisation:
+def normalisation_from(ds: NlosStepDataset, relative_to_center: bool = False) -> Normalisation:
     """Target normalisation from a (training) data set; see ``perception.nlos.normalise``."""
     pos, vel = ds.targets()
     if len(pos) == 0:
@@ -664,7 +669,8 @@ def normalisation_from(ds: NlosStepDataset) -> Normalisation:
     if not room > 0:
         room = float(np.ptp(pos, axis=0).max()) or 1.0
     rms_v = float(np.sqrt(np.mean(vel ** 2)))
-    return Normalisation(tuple(float(x) for x in pos.mean(0)), room, max(rms_v, 0.05))
+    return Normalisation(tuple(float(x) for x in pos.mean(0)), room, max(rms_v, 0.05),
+                         relative_to_center)
 
 
 def input_statistics(ds: NlosStepDataset, max_items: int = 64, seed: int = 0

@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import nn
 
+from perception.errors import InputError
 from perception.nlos.model import (
     _LOGVAR_LIMIT,
     NlosOutput,
@@ -78,6 +79,10 @@ class FusedNlosNet(nn.Module):
         self.h1_b = _stack(m, lambda s: s.head[0].bias[None], dtype)
         self.h2_w = _stack(m, lambda s: s.head[2].weight.T, dtype)
         self.h2_b = _stack(m, lambda s: s.head[2].bias[None], dtype)
+        self.has_prior = a.prior is not None
+        if self.has_prior:
+            self.pr_w = _stack(m, lambda s: s.prior.weight.T, dtype)  # 2 2 dim
+            self.pr_b = _stack(m, lambda s: s.prior.bias[None], dtype)
 
     def _embed(self, x: torch.Tensor) -> torch.Tensor:
         if self.dtype == torch.float32:
@@ -114,6 +119,12 @@ class FusedNlosNet(nn.Module):
         onehot = F.one_hot(batch.slot.clamp(min=0), batch.num_slots).to(x.dtype) * real[..., None]
         count = onehot.sum(1).clamp(min=1.0)
         pooled = (torch.einsum("bns,tbnd->tbsd", onehot, x) / count[None, ..., None]).flatten(1, 2)
+        if self.has_prior:
+            if batch.prior is None:
+                raise InputError("this model predicts offsets from the hidden space's centre: "
+                                 "the batch needs its prior (PackedBatch.with_prior)")
+            pr = batch.prior_slots().flatten(0, 1).to(self.dtype)  # (b s) 2
+            pooled = pooled + torch.baddbmm(self.pr_b, pr.expand(2, -1, -1), self.pr_w)
         h = F.gelu(torch.baddbmm(self.h1_b, pooled, self.h1_w))
         out = torch.baddbmm(self.h2_b, h, self.h2_w).view(2, b, batch.num_slots, 4)
         per = out[:, batch.plane_seq, batch.plane_slot].float()

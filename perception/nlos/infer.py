@@ -33,6 +33,7 @@ int8 pays only for long multi-step sequences of the paper preset.
 from __future__ import annotations
 
 import copy
+import logging
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -45,10 +46,21 @@ from perception.errors import InputError
 from perception.nlos.checkpoint import load_model
 from perception.nlos.fused import FusedNlosNet
 from perception.nlos.model import NlosOutput, NlosPatchNet, count_parameters
-from perception.nlos.normalise import Normalisation
+from perception.nlos.normalise import Normalisation, center_in_planes
 from perception.nlos.options import InferOptions, NlosOptions
 from perception.nlos.packing import PlaneTokens, pack, patchify_patch
 from perception.types import PlaneEstimate, PlanePatch
+
+
+log = logging.getLogger(__name__)
+
+
+def _check_center(center_xy: Sequence[float] | np.ndarray) -> np.ndarray:
+    c = np.asarray(center_xy, np.float64)
+    if c.shape != (2,) or not np.isfinite(c).all():
+        raise InputError(f"hidden_center: expected finite world (x, y) in metres, got "
+                         f"{np.asarray(center_xy).tolist()}")
+    return c
 
 
 class SplitBf16Linear(nn.Module):
@@ -133,21 +145,66 @@ def convert_for_inference(net: NlosPatchNet, precision: str, fused: bool = False
 
 
 class NlosEstimator:
-    """The NLOS-Patch network as a callable: planes of one or more steps -> estimates."""
+    """The NLOS-Patch network as a callable: planes of one or more steps -> estimates.
+
+    A ``center_offset`` model (see ``perception.nlos.normalise``) predicts the person's offset
+    from the hidden space's centre, so it needs that centre (world x, y, m; from the scene or
+    floor plan): ``hidden_center`` here, ``set_hidden_center`` or per call. Without one it
+    falls back to the centre its training episodes shared (``config.prior``), logging a
+    warning once; a model trained on several rooms has no fallback and raises ``InputError``.
+    """
 
     def __init__(self, checkpoint: str | Path, options: InferOptions | None = None,
-                 device: str = "cpu"):
+                 device: str = "cpu", hidden_center: Sequence[float] | None = None):
         net, opts, norm, self.config = load_model(checkpoint)
         self._setup(net, opts, norm, options or InferOptions(), device)
+        self.set_hidden_center(hidden_center)
 
     @classmethod
     def from_network(cls, net: NlosPatchNet, opts: NlosOptions, norm: Normalisation,
-                     options: InferOptions | None = None, device: str = "cpu") -> NlosEstimator:
+                     options: InferOptions | None = None, device: str = "cpu",
+                     hidden_center: Sequence[float] | None = None) -> NlosEstimator:
         """An estimator around an in-memory network (for evaluation and benchmarks)."""
         self = cls.__new__(cls)
         self.config = {}
         self._setup(net, opts, norm, options or InferOptions(), device)
+        self.set_hidden_center(hidden_center)
         return self
+
+    @property
+    def needs_hidden_center(self) -> bool:
+        """Whether this model reads the hidden space's centre (a ``center_offset`` model)."""
+        return self.opts.net.target == "center_offset"
+
+    def set_hidden_center(self, center_xy: Sequence[float] | None) -> None:
+        """The hidden space's centre (world x, y, m) used when a call gives none."""
+        self.hidden_center = None if center_xy is None else _check_center(center_xy)
+
+    def _centers(self, steps: Sequence[Sequence[PlanePatch]], hidden_center) -> np.ndarray:
+        """Per plane (flattened over the steps) the centre in its frame: ``m 2`` (m)."""
+        if hidden_center is None:
+            hidden_center = self.hidden_center
+        if hidden_center is None:
+            fallback = (self.config.get("prior") or {}).get("default_hidden_center")
+            if fallback is None:
+                raise InputError("this NLOS model predicts offsets from the hidden space's "
+                                 "centre: give it (NlosEstimator.set_hidden_center or "
+                                 "hidden_center=(x, y) in world metres)")
+            if not getattr(self, "_warned_fallback", False):
+                log.warning("no hidden-space centre given: using the training rooms' centre "
+                            "%s (right for the scenario it was trained on only)", fallback)
+                self._warned_fallback = True
+            hidden_center = fallback
+        c = np.asarray(hidden_center, np.float64)
+        if c.ndim == 2:  # one centre per step
+            if c.shape != (len(steps), 2):
+                raise InputError(f"hidden_center: expected (2,) or ({len(steps)}, 2), got "
+                                 f"{c.shape}")
+            c = np.repeat(c, [len(s) for s in steps], axis=0)
+        else:
+            c = _check_center(c)
+        T = np.array([np.asarray(p.world_from_plane, np.float64) for s in steps for p in s])
+        return center_in_planes(T, c)
 
     def _setup(self, net, opts, norm, options, device) -> None:
         if options.threads:
@@ -178,22 +235,32 @@ class NlosEstimator:
         batch = pack(planes, max_tokens).to(self.device)
         return self.net(batch)
 
-    def estimate(self, patches: Sequence[PlanePatch]) -> list[PlaneEstimate]:
+    def estimate(self, patches: Sequence[PlanePatch],
+                 hidden_center: Sequence[float] | None = None) -> list[PlaneEstimate]:
         """Estimates for the planes of one step, in input order."""
-        return self.estimate_steps([patches])[0]
+        return self.estimate_steps([patches], hidden_center=hidden_center)[0]
 
     def estimate_steps(self, steps: Sequence[Sequence[PlanePatch]],
-                       max_tokens: int | None = None) -> list[list[PlaneEstimate]]:
+                       max_tokens: int | None = None,
+                       hidden_center: Sequence[float] | np.ndarray | None = None
+                       ) -> list[list[PlaneEstimate]]:
         """Estimates for several steps at once, packed into sequences of ``max_tokens``.
 
         ``None`` packs everything into one sequence. A plane too small for one patch, or with
         too few valid pixels, raises ``InputError``; filter with ``usable`` first to skip them.
+        ``hidden_center``: world (x, y) of the hidden space's centre, one ``2`` for all steps
+        or ``len(steps) 2``; only ``center_offset`` models read it (default: the estimator's).
         """
         flat = [p for step in steps for p in step]
         if not flat:
             raise InputError("no planes to estimate from: the sequence is empty")
-        out = self.run_tokens([self.tokens(p) for p in flat], max_tokens)
-        pos = self.norm.decode_position(out.position.cpu().numpy().astype(np.float64))
+        center = self._centers(steps, hidden_center) if self.needs_hidden_center else None
+        batch = pack([self.tokens(p) for p in flat], max_tokens)
+        if center is not None:
+            batch = batch.with_prior(self.norm.prior_features(center))
+        with torch.inference_mode():
+            out = self.net(batch.to(self.device))
+        pos = self.norm.decode_position(out.position.cpu().numpy().astype(np.float64), center)
         vel = self.norm.decode_velocity(out.velocity.cpu().numpy().astype(np.float64))
         lvp = self.norm.position_log_var_si(out.log_var_position.cpu().numpy().astype(np.float64))
         lvv = self.norm.velocity_log_var_si(out.log_var_velocity.cpu().numpy().astype(np.float64))

@@ -14,7 +14,9 @@ Choices the paper leaves open: no per-patch LayerNorm on the input (it would era
 patch's mean brightness, which carries the NLOS signal); instead fixed per-channel input
 standardisation buffers (set from training data). Padding tokens form a block of their own
 (slot -1), so no attention row is ever fully masked (which gives NaN in SDPA). The log-variance
-outputs are soft-clamped to [-12, 12].
+outputs are soft-clamped to [-12, 12]. ``center_offset`` models (see
+``perception.nlos.normalise``) add an embedding of the hidden space's centre in the plane's
+frame to each plane's pooled feature; their zero output is the room-centre predictor.
 
 Attention implementation (measured with ``pathfinder bench nlos --attention`` on this project's
 2-core AMX Xeon, contended, so indicative): at one step's shapes (3 planes, 13-48 tokens)
@@ -35,6 +37,7 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import nn
 
+from perception.errors import InputError
 from perception.nlos.options import NetOptions
 from perception.nlos.packing import METRIC_FEATURES, PackedBatch
 
@@ -154,6 +157,16 @@ class PlanePatchTransformer(nn.Module):
         self.norm = nn.LayerNorm(dim)
         self.head = nn.Sequential(nn.Linear(dim, opts.head_hidden), nn.GELU(),
                                   nn.Linear(opts.head_hidden, 4))
+        #: ``center_offset`` models: the hidden space's centre in the plane frame (normalised),
+        #: embedded and added to the pooled plane feature.
+        self.prior = nn.Linear(2, dim) if opts.target == "center_offset" else None
+        if self.prior is not None:
+            # A zero mean output is the room-centre (position) and standing-still (velocity)
+            # predictor; zero biases start near it. Zeroing the weights as well would start
+            # exactly there but starves the body of gradient (measured on the synthetic set,
+            # 3 epochs: 1.97 m against 1.58 m without), so they keep their usual init.
+            with torch.no_grad():
+                self.head[2].bias[:2].zero_()
 
     @torch.no_grad()
     def fold_input_standardisation(self) -> None:
@@ -172,8 +185,10 @@ class PlanePatchTransformer(nn.Module):
         return metric_features(metric, self.freqs, self.opts.metric_scale_m)
 
     def forward(self, patches: torch.Tensor, grid: torch.Tensor, metric: torch.Tensor,
-                slot: torch.Tensor, num_slots: int) -> torch.Tensor:
-        """patches ``b n d``, grid ``b n 2``, metric ``b n 5``, slot ``b n`` -> ``b s 4``."""
+                slot: torch.Tensor, num_slots: int, prior: torch.Tensor | None = None
+                ) -> torch.Tensor:
+        """patches ``b n d``, grid ``b n 2``, metric ``b n 5``, slot ``b n``, prior ``b s 2``
+        (``center_offset`` models) -> ``b s 4``."""
         if self.training and self.opts.token_dropout > 0:
             index, slot = drop_tokens(slot, self.opts.token_dropout)
             patches = torch.gather(patches, 1, index[..., None].expand(-1, -1, patches.shape[-1]))
@@ -204,6 +219,10 @@ class PlanePatchTransformer(nn.Module):
         onehot = F.one_hot(slot.clamp(min=0), num_slots).to(x.dtype) * real[..., None]
         count = onehot.sum(1).clamp(min=1.0)  # b s; empty slots stay finite
         pooled = torch.einsum("bns,bnd->bsd", onehot, x) / count[..., None]
+        if self.prior is not None:
+            if prior is None:
+                raise ValueError("a center_offset model needs the prior (PackedBatch.prior)")
+            pooled = pooled + self.prior(prior.to(pooled.dtype))
         return self.head(pooled)
 
 
@@ -224,10 +243,14 @@ class NlosPatchNet(nn.Module):
 
     def forward(self, batch: PackedBatch) -> NlosOutput:
         """Per-plane estimates (normalised units) for every plane in ``batch``."""
+        prior = batch.prior_slots() if self.opts.target == "center_offset" else None
+        if prior is not None and batch.prior is None:
+            raise InputError("this model predicts offsets from the hidden space's centre: "
+                             "the batch needs its prior (PackedBatch.with_prior)")
         pos, lv_pos = _split(self.mppt(batch.raw, batch.grid, batch.metric, batch.slot,
-                                       batch.num_slots), batch)
+                                       batch.num_slots, prior), batch)
         vel, lv_vel = _split(self.dppt(batch.diff, batch.grid, batch.metric, batch.slot,
-                                       batch.num_slots), batch)
+                                       batch.num_slots, prior), batch)
         return NlosOutput(pos, lv_pos, vel, lv_vel)
 
 

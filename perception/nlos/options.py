@@ -41,6 +41,11 @@ class NetOptions(Options):
     metric_embedding: bool = True
     #: Length scale (m) of the metric embedding's lowest frequency.
     metric_scale_m: float = pydantic.Field(16.0, gt=0.0)
+    #: What the position output means: ``plane`` (the paper: the person's (u, n) in the
+    #: plane's frame, less one global offset) or ``center_offset`` (the person's offset from
+    #: the hidden space's centre in the plane's frame; the network then also reads that centre,
+    #: see ``perception.nlos.normalise``; our deviation, for a learnable prior).
+    target: Literal["plane", "center_offset"] = "plane"
 
     @pydantic.model_validator(mode="after")
     def _check(self) -> NetOptions:

@@ -146,7 +146,9 @@ class PackedBatch:
     grid: ``b n 2`` int64 (row from the floor, column); metric: ``b n 5`` float32;
     slot: ``b n`` int64, the plane slot of each token in its sequence, -1 for padding;
     plane_seq, plane_slot: ``m`` int64, where plane ``i`` (input order) lives;
-    num_slots: slots per sequence (the most planes any sequence holds).
+    num_slots: slots per sequence (the most planes any sequence holds);
+    prior: ``m 2`` float32 or None, per plane (input order) the hidden space's centre in its
+    frame over the room scale (``Normalisation.prior_features``), for ``center_offset`` models.
     """
 
     raw: torch.Tensor
@@ -157,6 +159,7 @@ class PackedBatch:
     plane_seq: torch.Tensor
     plane_slot: torch.Tensor
     num_slots: int
+    prior: torch.Tensor | None = None
 
     @property
     def num_planes(self) -> int:
@@ -173,7 +176,28 @@ class PackedBatch:
         return PackedBatch(self.raw.to(device), self.diff.to(device), self.grid.to(device),
                            self.metric.to(device), self.slot.to(device),
                            self.plane_seq.to(device), self.plane_slot.to(device),
-                           self.num_slots)
+                           self.num_slots,
+                           None if self.prior is None else self.prior.to(device))
+
+    def with_prior(self, prior: NDArray[np.float32] | torch.Tensor) -> PackedBatch:
+        """The same batch with per-plane prior features ``m 2`` (input order)."""
+        t = torch.as_tensor(prior, dtype=torch.float32).reshape(-1, 2)
+        if t.shape[0] != self.num_planes:
+            raise InputError(f"prior for {t.shape[0]} planes, the batch holds "
+                             f"{self.num_planes}")
+        if not torch.isfinite(t).all():
+            raise InputError("the hidden space's centre (prior) holds NaN or infinity")
+        return PackedBatch(self.raw, self.diff, self.grid, self.metric, self.slot,
+                           self.plane_seq, self.plane_slot, self.num_slots,
+                           t.to(self.slot.device))
+
+    def prior_slots(self) -> torch.Tensor:
+        """``b s 2``: each plane's prior at its slot (zeros in empty slots)."""
+        b = self.slot.shape[0]
+        out = torch.zeros(b, self.num_slots, 2, dtype=torch.float32, device=self.slot.device)
+        if self.prior is not None:
+            out[self.plane_seq, self.plane_slot] = self.prior.to(out.device)
+        return out
 
 
 def pack_groups(groups: Sequence[Sequence[PlaneTokens]]) -> PackedBatch:

@@ -206,7 +206,13 @@ def evaluate(net: torch.nn.Module, loader, norm: Normalisation, device: torch.de
         s_p, s_v = norm.position_scale, norm.velocity_scale
         sums[0] += (((out.position - batch.position) * s_p) ** 2).sum().double()
         sums[1] += (((out.velocity - batch.velocity) * s_v) ** 2).sum().double()
-        sums[2] += ((batch.position * s_p) ** 2).sum().double()  # the mean predictor
+        # The mean predictor: the training set's mean (u, n), whatever the target's origin.
+        origin = torch.as_tensor(norm.position_offset, dtype=torch.float32, device=device)
+        if norm.relative_to_center:
+            truth_m = batch.position * s_p + batch.packed.prior * s_p
+        else:
+            truth_m = batch.position * s_p + origin
+        sums[2] += ((truth_m - origin) ** 2).sum().double()
         sums[3] += (((batch.center - batch.position) * s_p) ** 2).sum().double()
         sums[4] += ((batch.velocity * s_v) ** 2).sum().double()  # predicting standing still
         sums[5] += batch.position.shape[0]
@@ -224,11 +230,20 @@ def _collate_train(samples, norm, max_tokens) -> TrainBatch:
     return collate(samples, norm, max_tokens)
 
 
+def default_hidden_center(ds: NlosStepDataset) -> list[float] | None:
+    """The training episodes' hidden-space centre (world x, y) if they all share one, else
+    None: the estimator's fallback when its caller gives none (see ``NlosEstimator``)."""
+    centers = {tuple(np.round(c, 6)) for c in ds.room_center.values()}
+    return [float(v) for v in centers.pop()] if len(centers) == 1 else None
+
+
 def _model_config(opts: NlosOptions, norm: Normalisation, topts: TrainOptions,
-                  manifest: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+                  manifest: dict[str, Any], extra: dict[str, Any],
+                  hidden_center: list[float] | None = None) -> dict[str, Any]:
     return {
         "options": opts.model_dump(mode="json"),
         "normalisation": norm.to_dict(),
+        "prior": {"default_hidden_center": hidden_center},
         "train": {"data": str(topts.data), "data_seed": manifest.get("seed"),
                   "data_scenario": manifest.get("scenario"),
                   "data_code_version": manifest.get("code_version"),
@@ -276,12 +291,18 @@ def _train(topts: TrainOptions, d: Dist) -> dict[str, Any]:
                          f"{opts.net.patch}x{opts.net.patch} px")
 
     net = NlosPatchNet(opts.net)
-    norm = normalisation_from(train_ds)
+    norm = normalisation_from(train_ds, opts.net.target == "center_offset")
     stats = input_statistics(train_ds, seed=topts.seed)
     with torch.no_grad():
         for stream, key in ((net.mppt, "raw"), (net.dppt, "diff")):
             stream.in_mean.copy_(torch.from_numpy(stats[f"{key}_mean"]))
             stream.in_std.copy_(torch.from_numpy(stats[f"{key}_std"]))
+    if opts.loss.alpha == 0:
+        # No velocity loss: the velocity means get no gradient, so start (and stay) at zero,
+        # the standing-still predictor, rather than at a random untrained output.
+        with torch.no_grad():
+            net.dppt.head[2].weight[:2].zero_()
+            net.dppt.head[2].bias[:2].zero_()
     net.to(device)
     decay = [p for n, p in net.named_parameters() if p.ndim >= 2 and "pos_" not in n]
     no_decay = [p for n, p in net.named_parameters() if not (p.ndim >= 2 and "pos_" not in n)]
@@ -330,7 +351,8 @@ def _train(topts: TrainOptions, d: Dist) -> dict[str, Any]:
                                max_tokens=opts.max_tokens_per_sequence))
 
     def config(extra):
-        return _model_config(opts, norm, topts, manifest, {"epoch": epoch, "step": step, **extra})
+        return _model_config(opts, norm, topts, manifest, {"epoch": epoch, "step": step, **extra},
+                             default_hidden_center(train_ds))
 
     def checkpoint(batch_in_epoch: int, names: list[str], extra: dict[str, Any]) -> None:
         if not d.main:
@@ -415,7 +437,8 @@ def _train(topts: TrainOptions, d: Dist) -> dict[str, Any]:
                                **last_val, "seconds": time.perf_counter() - t0})
                 if progress is not None:
                     progress.write(f"epoch {epoch}: val position RMSE "
-                                   f"{last_val['rmse_position_m']:.3f} m (mean predictor "
+                                   f"{last_val['rmse_position_m']:.3f} m (room centre "
+                                   f"{last_val['baseline_center_position_m']:.3f} m, mean "
                                    f"{last_val['baseline_mean_position_m']:.3f} m), velocity "
                                    f"{last_val['rmse_velocity_mps']:.3f} m/s")
             improved = bool(last_val) and last_val["rmse_position_m"] < best
