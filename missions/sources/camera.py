@@ -151,7 +151,8 @@ class VehicleFeed:
             self.cond.notify_all()
 
     def _on_imu(self, m: Any) -> None:
-        t = float(m.t) - self.clock_offset_s
+        # on the nanosecond grid of a recording's stamps, so a replay gives VIO the same times
+        t = round((float(m.t) - self.clock_offset_s) * 1e9) / 1e9
         with self._lock:
             if t <= self.last_imu_t:
                 return

@@ -166,7 +166,8 @@ class RealSenseSource:
                     self._t0 = t_dev
                     if self.vehicle is not None:
                         self.clock_offset_s = float(self.vehicle.vehicle_time)
-                t = t_dev - self._t0
+                # on the nanosecond grid of a recording's stamps (a replay: the same times)
+                t = round((t_dev - self._t0) * 1e9) / 1e9
             if frame.is_motion_frame():
                 d = frame.as_motion_frame().get_motion_data()
                 row = [t, float(d.x), float(d.y), float(d.z)]

@@ -155,7 +155,9 @@ class SimSource:
             self._cond.notify_all()
 
     def _on_imu(self, m: Any) -> None:
-        t = float(m.t) - self.clock_offset_s
+        # on the nanosecond grid a recording stores (ROS stamps): a replay then hands VIO
+        # the very same sample times, not ones rounded by up to 0.5 ns
+        t = round((float(m.t) - self.clock_offset_s) * 1e9) / 1e9
         with self._imu_lock:
             if t <= self._last_imu_t:
                 return  # out of order or repeated: VIO needs increasing times

@@ -198,8 +198,12 @@ def test_the_recorded_flight_replays_to_its_estimates(capsys, flight, tmp_path):
     assert again["frames"] == live["frames"]
     assert again["series"]["t"] == live["series"]["t"]
     est = np.array(again["series"]["estimate"], dtype=float)
+    # bit for bit, up to float summation: lossless images, IMU samples on the recording's
+    # nanosecond grid (a sub-ns difference in the stamps grows to millimetres through VIO)
     np.testing.assert_allclose(est, np.array(live["series"]["estimate"], dtype=float),
-                               atol=1e-6)
+                               atol=1e-9)
+    assert again["vio"]["position_rmse_m"] == pytest.approx(live["vio"]["position_rmse_m"],
+                                                            abs=1e-9)
     assert again["rmse_x_mm"] == pytest.approx(live["rmse_x_mm"], abs=1e-3)
     assert again["walls_used"] == live["walls_used"]
     # and the same report files
