@@ -311,8 +311,13 @@ def test_a_stereo_video_flies_without_the_network_and_lands_when_it_ends(capsys,
                     reason=f"the shipped NLOS checkpoint {DEFAULT_CHECKPOINT} is not in this "
                            "checkout yet")
 def test_the_default_mission_tracks_the_person_better_than_the_room_centre(capsys, tmp_path):
-    rc = main(["fly", "--json", "--speed", "2", "--instance", "66", "--planner", "fixed",
-               "--out", str(tmp_path)])
+    # the default scenario, mission and shipped checkpoint, the mission as written, at 4x
+    # (the loop keeps every estimation frame and drops VIO frames it cannot afford); no
+    # plots (checked by the short flight's test)
+    config = tmp_path / "no_plots.toml"
+    config.write_text("[report]\nplots = false\n")
+    rc = main(["fly", "--json", "--speed", "4", "--instance", "66", "--planner", "fixed",
+               "--config", str(config), "--out", str(tmp_path / "out")])
     assert rc == 0
     s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert s["run"]["nlos_network"] == "loaded" and s["scored_steps"] >= 10
