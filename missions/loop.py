@@ -35,12 +35,17 @@ IMU with the next frame; VIO bridges the frame gap with the IMU):
 
 The cost is a coarser VIO frame rate (``frames_skipped``, ``vio_stride``); if even the
 estimation steps cannot keep up, the lag grows and is reported (``lag_s``): then fly slower
-(``--speed`` < 1) or lower the resolution.
+(``--speed`` < 1) or lower the resolution. After the landing the loop *catches up*
+(``catch_up``): it processes the camera steps up to the touch-down it had not reached yet,
+with the same frame rules, so the estimates and the report cover the whole flight
+(``caught_up_s``: how far behind it was); the pilot steered by the late estimates meanwhile.
 
-Real-time factor: ``realtime_factor`` is vehicle seconds per wall second over the flight;
-``perception_load`` the wall seconds of rendering + perception per camera second if every
-frame were processed (below 1: keeps up without dropping). Both are measured on the machine
-at hand.
+Real-time factor: ``realtime_factor`` is perception's pace -- run-clock seconds of camera
+steps processed per wall second of the loop, catching up included (1 at ``--speed 1``: it
+kept up; below the vehicle's speed-up: it fell behind); ``vehicle_rate`` is the vehicle
+clock's pace (its speed-up, as measured); ``perception_load`` the wall seconds of rendering +
+perception per camera second if every frame were processed (below 1: keeps up without
+dropping a frame). All are measured on the machine at hand.
 """
 
 from __future__ import annotations
@@ -95,6 +100,9 @@ class LoopOptions(Options):
     flight_timeout_s: float = pydantic.Field(900.0, gt=0.0)
     #: Wall seconds to wait for a camera step's telemetry before the link counts as lost.
     read_timeout_s: float = pydantic.Field(15.0, gt=0.0)
+    #: After the landing, process the camera steps up to it that the loop could not keep up
+    #: with (every estimation step; the report then covers the whole flight).
+    catch_up: bool = True
     #: Vehicle seconds to wait, once landed, for the autopilot's auto-disarm (PX4's
     #: COM_DISARM_LAND: 2 s) before the final state is recorded (0: do not wait).
     disarm_wait_s: float = pydantic.Field(4.0, ge=0.0)
@@ -192,6 +200,11 @@ class ClosedLoop:
         self._strides: list[int] = []
         self._last_status = -math.inf
         self._last_truth: SourceTruth | None = None
+        self._t_last = 0.0       # run-clock time of the last step processed
+        self._caught_up_s = 0.0  # run-clock seconds processed after the landing
+        self._wall0 = self._veh0 = math.nan
+        self._t_flight0: float | None = None
+        self._t_done: float | None = None
         self._tty = bool(getattr(status, "isatty", lambda: False)())
 
     # ------------------------------------------------------------------ events
@@ -223,45 +236,34 @@ class ClosedLoop:
                        self.initial_pose)
         self.recorder.start(info)
         wall0, veh0 = time.monotonic(), float(self.vehicle.vehicle_time)
-        t_flight0: float | None = None
+        self._wall0, self._veh0 = wall0, veh0
+        self._t_flight0: float | None = None
+        self._t_done: float | None = None
         interrupted, error = False, None
         k = -1
         try:
             while not self.pilot.done:
                 k = self._next_index(k)
-                started, cpu0 = time.monotonic(), time.process_time()
-                step = src.read(k, self.pipeline.is_estimation_time(src.time_of(k)),
-                                o.read_timeout_s)
-                true_pose = step.truth.world_from_body if step.truth is not None else None
-                out = self.pipeline.step(step.packet, true_pose)
-                cost = time.monotonic() - started
-                self._busy_s += cost
-                self._cost[out.estimation].append(cost)
-                self._cpu[out.estimation].append(time.process_time() - cpu0)
-                e = self._ema[out.estimation]
-                self._ema[out.estimation] = cost if e is None else 0.8 * e + 0.2 * cost
-                if (self._frames + 1) % 10 == 0:  # re-decide every ten frames processed
-                    self._update_stride(wall0, veh0)
-                self._frames += 1
-                self._skipped += step.skipped
-                self._lags.append(self._run_time() - step.packet.t)
-                state = self.vehicle.latest()
-                self._after_step(step, out, state)
-                if t_flight0 is None and step.packet.t >= o.ground_s:
+                state = self._process(k)
+                t_flight0 = self._t_flight0
+                if t_flight0 is None and self._t_last >= o.ground_s:
                     self.pilot.start()
-                    t_flight0 = float(self.vehicle.vehicle_time)
+                    self._t_flight0 = t_flight0 = float(self.vehicle.vehicle_time)
                 if t_flight0 is not None:
                     self.pilot.update(float(self.vehicle.vehicle_time), self.pipeline.last_person,
                                       self.vehicle.latest())
                     if self.vehicle.vehicle_time - t_flight0 > o.flight_timeout_s:
                         raise MissionsError(f"the flight took more than {o.flight_timeout_s:g} "
                                             "s of vehicle time: landing and giving up")
-                self._show(state, wall0, veh0)
+                self._show(state)
                 if getattr(src, "exhausted", False) and not self.pilot.done:
                     # a video file (or a recording) has no frame left: nothing more to see
                     self.event("source_ended", "the camera source has no more frames: landing")
                     self._land("after the source ended")
                     break
+            self._t_done = float(self.vehicle.vehicle_time)
+            if o.catch_up and not getattr(src, "exhausted", False):
+                self._catch_up(k)
         except KeyboardInterrupt:
             interrupted = True
             self.event("interrupted", "Ctrl-C: landing")
@@ -273,16 +275,62 @@ class ClosedLoop:
             raise
         finally:
             with _sigint_held():  # a second Ctrl-C must not lose the recording
-                if t_flight0 is not None:
+                if self._t_done is None:
+                    self._t_done = float(self.vehicle.vehicle_time)
+                wall = time.monotonic() - wall0  # the loop's work, catching up included
+                if self._t_flight0 is not None:
                     self._wait_disarmed()
-                wall = time.monotonic() - wall0
                 veh = float(self.vehicle.vehicle_time) - veh0
-                summary = self._summary(wall, veh, t_flight0, interrupted, error)
+                summary = self._summary(wall, veh, self._t_flight0, interrupted, error)
                 if self._tty:
                     self._print("\n")
                 self.recorder.close(summary)
                 self.summary = summary
         return summary
+
+    def _process(self, k: int) -> Any:
+        """Camera step ``k``: read, perception, figures, recorder; returns the telemetry."""
+        o, src = self.options, self.source
+        started, cpu0 = time.monotonic(), time.process_time()
+        step = src.read(k, self.pipeline.is_estimation_time(src.time_of(k)), o.read_timeout_s)
+        true_pose = step.truth.world_from_body if step.truth is not None else None
+        out = self.pipeline.step(step.packet, true_pose)
+        cost = time.monotonic() - started
+        self._busy_s += cost
+        self._cost[out.estimation].append(cost)
+        self._cpu[out.estimation].append(time.process_time() - cpu0)
+        e = self._ema[out.estimation]
+        self._ema[out.estimation] = cost if e is None else 0.8 * e + 0.2 * cost
+        if (self._frames + 1) % 10 == 0:  # re-decide every ten frames processed
+            self._update_stride(self._wall0, self._veh0)
+        self._frames += 1
+        self._skipped += step.skipped
+        self._t_last = float(step.packet.t)
+        if not self._caught_up_s:  # after the landing the vehicle's clock runs on: no lag
+            self._lags.append(self._run_time() - step.packet.t)
+        state = self.vehicle.latest()
+        self._after_step(step, out, state)
+        return state
+
+    def _catch_up(self, k: int) -> None:
+        """After the landing: the camera steps up to it that the loop has not processed yet
+        (it ran behind), with the same frame rules, so the estimates cover the whole flight;
+        the pilot is done and steers nothing."""
+        end = self.source.latest_index()
+        behind = self.source.time_of(end) - self._t_last if end > k else 0.0
+        if behind <= 0.0:
+            return
+        self.event("catching_up", f"perception is {behind:.1f} s behind the landing: "
+                                  "processing the camera steps up to it")
+        self._caught_up_s = behind
+        while True:
+            k = self._next_index(k)
+            if k > end:
+                break
+            state = self._process(k)
+            self._show(state)
+            if getattr(self.source, "exhausted", False):
+                break
 
     def _land(self, why: str = "after the interruption") -> None:
         """Land the vehicle (if it flies), tolerating a second failure; the event says where
@@ -443,13 +491,13 @@ class ClosedLoop:
             self.status.write(text)
             self.status.flush()
 
-    def _show(self, state: Any, wall0: float, veh0: float) -> None:
+    def _show(self, state: Any) -> None:
         now = time.monotonic()
         if self.status is None or now - self._last_status < self.options.status_period_s:
             return
         self._last_status = now
-        wall = now - wall0
-        rtf = (self.vehicle.vehicle_time - veh0) / wall if wall > 0 else math.nan
+        wall = now - self._wall0
+        rtf = self._t_last / wall if wall > 0 else math.nan  # perception's pace
         mode = "-" if state is None else state.mode.value.upper()
         pos = "(   -,    -,    -)" if state is None else \
             "({:5.2f}, {:5.2f}, {:5.2f})".format(*state.position)
@@ -484,11 +532,17 @@ class ClosedLoop:
 
         load, mean = load_of(self._cost)
         cpu_load, cpu_mean = load_of(self._cpu)
-        t_end = float(self.vehicle.vehicle_time)
+        t_end = self._t_done if self._t_done is not None else float(self.vehicle.vehicle_time)
         summary: dict[str, Any] = {
             **errs,
+            # take-off command to touch-down (or to the interruption), vehicle seconds
             "duration_s": (t_end - t_flight0) if t_flight0 is not None else 0.0,
-            "realtime_factor": veh / wall if wall > 0 else math.nan,
+            # perception's pace: run-clock seconds of camera steps processed per wall second
+            # of the loop (catching up after the landing included); the vehicle's own pace
+            # (its clock, never paused) is vehicle_rate
+            "realtime_factor": self._t_last / wall if wall > 0 else math.nan,
+            "vehicle_rate": veh / wall if wall > 0 else math.nan,
+            "caught_up_s": self._caught_up_s,
             "planner": self.pilot.name,
             "walls_used": sorted(int(w) for w in self._walls),
             "wall_steps": {str(k): int(v) for k, v in sorted(self._walls.items())},

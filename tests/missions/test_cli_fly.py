@@ -159,6 +159,10 @@ def test_a_flight_writes_its_recording_report_plots_and_html(flight):
     assert report["centre_rmse_x_mm"] == pytest.approx(1000 * np.sqrt(np.mean(np.sum(
         (truth[ok, :2] - [1.5, 5.65]) ** 2, axis=1))))
     assert all(isinstance(w, int) for w in report["walls_used"])
+    # the estimates cover the flight up to the touch-down (behind, the loop catches up)
+    landed = max(e["t"] for e in report["events"] if e["kind"] == "landed")
+    assert report["series"]["t"][-1] >= landed - 0.5 - 1e-6, (report["series"]["t"][-1], landed)
+    assert report["realtime_factor"] <= report["vehicle_rate"] + 0.05  # perception's pace
     assert report["run"]["scenario"] == "small" and report["run"]["nlos_network"] == "loaded"
     # landed and disarmed at the end, as the telemetry says
     final = report["vehicle_final"]
