@@ -112,6 +112,9 @@ def targets(doc: dict[str, Any]) -> dict[str, Any]:
     bcrb = doc.get("bcrb_x_mm")
     if ours is not None and bcrb:
         out.update(ours_over_bcrb=ours / bcrb["mean"] if bcrb["mean"] > 0 else math.inf)
+    if bcrb and bcrb["mean"] > 0 and "best_baseline" in out:
+        # how far any tracker could beat the best baseline here: one at the Bayesian bound
+        out["best_baseline_over_bcrb"] = out["best_baseline_rmse_x_mm"] / bcrb["mean"]
 
     def better(a: str, b: str) -> bool | None:
         x, y = _mean(doc, a), _mean(doc, b)

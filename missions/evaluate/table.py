@@ -96,6 +96,9 @@ def targets_lines(doc: dict[str, Any]) -> str:
         out.append(f"- ours vs best baseline ({t['best_baseline']}): "
                    f"{t['best_baseline_over_ours']:.2f}x better (target >= 3x: "
                    f"{'met' if t['beats_best_baseline_3x'] else 'MISSED'})")
+    if "best_baseline_over_bcrb" in t:
+        out.append(f"  (a tracker at the Bayesian bound would be "
+                   f"{t['best_baseline_over_bcrb']:.2f}x better than the best baseline)")
     if "ours_over_crb" in t:
         out.append(f"- ours / CRB: {t['ours_over_crb']:.2f} (target <= 2: "
                    f"{'met' if t['within_2x_crb'] else 'MISSED'})")

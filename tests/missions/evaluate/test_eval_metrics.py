@@ -65,6 +65,7 @@ def test_targets_are_read_from_the_document():
     assert a["with_velocity_better_than_without"] is False
     assert a["fusion_better_than_averaging"] is True
     assert t["crb_above_room_centre"] is False  # 8 mm against 2 m: the bound is informative
+    assert t["best_baseline_over_bcrb"] == pytest.approx(50.0 / 6.0)
     doc = _doc()
     doc["crb_x_mm"] = {"mean": 3000.0, "std": 1.0}  # frames know less than the room prior
     doc["targets"] = schema.targets(doc)
