@@ -277,10 +277,11 @@ class ClosedLoop:
             with _sigint_held():  # a second Ctrl-C must not lose the recording
                 if self._t_done is None:
                     self._t_done = float(self.vehicle.vehicle_time)
-                wall = time.monotonic() - wall0  # the loop's work, catching up included
+                # the loop's work, catching up included (not the wait for the disarm)
+                wall = time.monotonic() - wall0
+                veh = float(self.vehicle.vehicle_time) - veh0
                 if self._t_flight0 is not None:
                     self._wait_disarmed()
-                veh = float(self.vehicle.vehicle_time) - veh0
                 summary = self._summary(wall, veh, self._t_flight0, interrupted, error)
                 if self._tty:
                     self._print("\n")
@@ -320,8 +321,9 @@ class ClosedLoop:
         behind = self.source.time_of(end) - self._t_last if end > k else 0.0
         if behind <= 0.0:
             return
-        self.event("catching_up", f"perception is {behind:.1f} s behind the landing: "
-                                  "processing the camera steps up to it")
+        if behind >= self.pipeline.period_s:  # more than the usual last step or two
+            self.event("catching_up", f"perception is {behind:.1f} s behind the landing: "
+                                      "processing the camera steps up to it")
         self._caught_up_s = behind
         while True:
             k = self._next_index(k)
