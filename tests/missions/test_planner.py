@@ -195,5 +195,8 @@ def test_the_active_pilot_flies_the_planners_viewpoints_and_lands(setup):
     assert d.min() < 0.5 * d[0] + 0.3  # it flew toward the first viewpoint
     cs = setup.rig.scene.camera_space
     assert np.all(cs.contains(track[:, :2], margin=0.2))
-    # it came back to touch down about when the budget said (take-off to landed)
-    assert 8.0 < s["duration_s"] < 20.0, (s["duration_s"], s["events"])
+    # it flew its budget (take-off to touch-down: 12 s) and turned back in time to keep it
+    # (the pilot decides on vehicle time at each processed frame, so up to a frame late)
+    at = {e["kind"]: e["t"] for e in s["events"]}
+    assert s["duration_s"] > 8.0, s["events"]
+    assert at["return"] - at["takeoff"] < 12.0 - 1.2 / 0.7 + 2.0, s["events"]
