@@ -112,6 +112,23 @@ def room_centre(episode: EvalEpisode) -> tuple[F64, F64]:
     return (np.tile(episode.room_center, (episode.steps, 1)), np.zeros((episode.steps, 2)))
 
 
+def room_prior(offsets: dict[int, tuple[NDArray, NDArray, NDArray]]
+               ) -> dict[int, tuple[F64, F64]]:
+    """A reference for what a learned method gets from the room alone: per trial, the room's
+    centre plus the mean offset from it of the people in the *other* trials (leave one out),
+    standing still. ``offsets``: trial -> (offsets (S, 2), velocities, room centre (2,)).
+    A method that does not beat it has learned where people tend to walk, not this person."""
+    total = sum((np.asarray(o, np.float64).sum(0) for o, _, _ in offsets.values()), np.zeros(2))
+    count = sum(len(o) for o, _, _ in offsets.values())
+    out = {}
+    for i, (o, _, centre) in offsets.items():
+        rest = count - len(o)
+        mean = (total - np.asarray(o, np.float64).sum(0)) / rest if rest else np.zeros(2)
+        out[i] = (np.tile(np.asarray(centre, np.float64) + mean, (len(o), 1)),
+                  np.zeros((len(o), 2)))
+    return out
+
+
 def background_centroid(episode: EvalEpisode) -> tuple[F64, F64]:
     """The non-learned baseline (perception.baselines.centroid)."""
     from perception.baselines.centroid import centroid_positions

@@ -139,6 +139,7 @@ def evaluate(opts: EvalOptions) -> tuple[dict[str, Any], Trajectories]:
             trial_errors(ep.index, pos, ep.position, vel if velocity else None, ep.velocity))
         tr.estimates.setdefault(name, {})[ep.index] = np.asarray(pos)[:, :2]
 
+    offsets: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     try:
         for ep in iter_episodes(opts.data, entries):
             tr.t[ep.index], tr.truth[ep.index] = ep.t, ep.position
@@ -153,6 +154,7 @@ def evaluate(opts: EvalOptions) -> tuple[dict[str, Any], Trajectories]:
             for k, used in planes_used.items():
                 used.append(float(np.mean([min(len(s), k) for s in main])))
             record("room_centre", ep, *methods.room_centre(ep))
+            offsets[ep.index] = (ep.position - ep.room_center, ep.velocity, ep.room_center)
             record("background_centroid", ep, *methods.background_centroid(ep))
             for name, net in nets.items():
                 if not ep.has_frames:
@@ -164,6 +166,11 @@ def evaluate(opts: EvalOptions) -> tuple[dict[str, Any], Trajectories]:
     finally:
         if bar is not None:
             bar.close()
+    for i, (pos, vel) in methods.room_prior(offsets).items():
+        off, v_true, centre = offsets[i]
+        errs.setdefault("room_prior", []).append(
+            trial_errors(i, pos, off + centre, vel, v_true))
+        tr.estimates.setdefault("room_prior", {})[i] = pos
     if frames_missing:
         for name in nets:
             errs.pop(name, None)
@@ -243,14 +250,14 @@ def _document(opts, manifest, entries, errs, status, ckinfo, planes_used, motion
               crb_info, crb_stats, bcrb_stats, nv_given) -> dict[str, Any]:
     velocity = {"ours": "network", "ours_one_plane": "network", "ours_no_optimisation": "network",
                 "ours_paper_fusion": "network", "ours_no_tracking": "network",
-                "ours_no_velocity": "kalman", "room_centre": "zero",
+                "ours_no_velocity": "kalman", "room_centre": "zero", "room_prior": "zero",
                 "background_centroid": "finite_difference", "tancik2018": "finite_difference",
                 "he2022": "finite_difference", "pacnet2023": "finite_difference"}
     out: dict[str, Any] = {}
-    for name in (*schema.REQUIRED_METHODS, "ours_no_tracking", "room_centre"):
+    for name in (*schema.REQUIRED_METHODS, "ours_no_tracking", "room_centre", "room_prior"):
         trials = errs.get(name)
         group = ("baseline" if name in schema.BASELINES else
-                 "reference" if name == "room_centre" else "ours")
+                 "reference" if name in ("room_centre", "room_prior") else "ours")
         entry = {"label": schema.LABELS.get(name, name), "group": group,
                  "velocity": velocity.get(name, "network"), "status": status.get(name, "ok")}
         if trials:

@@ -36,6 +36,7 @@ LABELS: dict[str, str] = {
     "ours_no_velocity": "w/o velocity", "ours_no_optimisation": "w/o optimisation",
     "ours_one_plane": "One plane", "ours": "All planes", "ours_paper_fusion": "Paper's fusion",
     "ours_no_tracking": "w/o tracking (extra)", "room_centre": "Room centre",
+    "room_prior": "Room prior (centre + other trials' mean offset)",
 }
 
 
@@ -128,5 +129,6 @@ def targets(doc: dict[str, Any]) -> dict[str, Any]:
                                                                   "ours_no_optimisation"),
         "ours_better_than_paper_fusion": better("ours", "ours_paper_fusion"),
         "ours_better_than_room_centre": better("ours", "room_centre"),
+        "ours_better_than_room_prior": better("ours", "room_prior"),
     }
     return out

@@ -2,7 +2,9 @@
 
 - Table 1: baselines, then ours with its ablations, RMSE_x (mm) and RMSE_v (mm/s) as
   mean +- std over trials, with the trials' Cramer-Rao bound beside RMSE_x (the same trials for
-  every row) and the ratio RMSE_x / CRB_x; the room-centre reference closes it.
+  every row) and the ratio RMSE_x / CRB_x; the references close it: the room centre, and the
+  room prior (the centre plus the mean offset of the people in the other trials: what can be
+  learned about the room without reading the person).
 - The planes figure as a table (RMSE_x against the number of planes fused).
 - The camera-motion subsets (the paper's figure 7 table).
 Velocities marked with a dagger are finite differences of the positions (the method has no
@@ -31,7 +33,7 @@ TABLE1_GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("Ours - PathFinder (Synthetic Data)", ("ours_no_velocity", "ours_no_optimisation",
                                             "ours_one_plane", "ours", "ours_paper_fusion",
                                             "ours_no_tracking")),
-    ("Reference", ("room_centre",)),
+    ("Reference", ("room_centre", "room_prior")),
 )
 
 

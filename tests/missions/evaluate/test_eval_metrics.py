@@ -117,3 +117,17 @@ def test_bounds_helpers():
     assert pick_times(np.arange(10.0), 3) == [0.0, 4.0, 9.0] or \
         pick_times(np.arange(10.0), 3) == [0.0, 5.0, 9.0]
     assert pick_times(np.arange(2.0), 5) == [0.0, 1.0]
+
+
+def test_room_prior_leaves_the_trial_out():
+    from missions.evaluate.methods import room_prior
+
+    c = np.array([1.0, 2.0])
+    offsets = {0: (np.full((2, 2), 1.0), np.zeros((2, 2)), c),
+               1: (np.full((4, 2), -1.0), np.zeros((4, 2)), c),
+               2: (np.full((2, 2), 3.0), np.zeros((2, 2)), c)}
+    out = room_prior(offsets)
+    # trial 0 sees the other six steps: (4 * -1 + 2 * 3) / 6 = 1/3, never its own offset
+    assert np.allclose(out[0][0], c + 1.0 / 3.0) and out[0][0].shape == (2, 2)
+    assert np.allclose(out[1][0], c + 2.0) and np.all(out[1][1] == 0.0)
+    assert np.allclose(room_prior({5: offsets[0]})[5][0], c)  # one trial: the centre
