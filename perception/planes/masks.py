@@ -8,7 +8,10 @@ and each colour pixel goes to the plane with the lowest score below the inlier t
 is the edge refinement by depth residual -- where two planes meet, the pixel goes to the one
 its depth fits. Masks are then cleaned: opening (speckle), closing restricted to unclaimed
 pixels, filling of enclosed holes that have no depth (textureless patches where SGBM failed),
-connected components below the minimum area dropped, and a minimum metric area.
+connected components below the minimum area dropped, and a minimum metric area. Finally a
+plane's mask is split into separate walls where its connected parts lie more than
+``split_gap_m`` apart along the plane: a depth sensor cannot tell two parallel walls a few
+centimetres apart (a partition in front of a wall, seen metres away along it), their extents can.
 """
 
 from __future__ import annotations
@@ -20,7 +23,13 @@ from numpy.typing import NDArray
 from perception.camera import PinholeCamera
 from perception.geometry import se3_inv
 from perception.planes.depth import DepthObservation
-from perception.planes.homography import inverse_depth_image, plane_homography, plane_in_frame
+from perception.planes.homography import (
+    inverse_depth_image,
+    plane_homography,
+    plane_in_frame,
+    ray_plane_points,
+    wall_axes,
+)
 from perception.planes.options import MaskOptions
 from perception.planes.ransac import PlaneFit
 
@@ -171,6 +180,45 @@ def metric_area(mask: BoolImage, plane: PlaneFit, color: PinholeCamera, world_fr
                                       / (color.fx * color.fy * rho ** 3 * abs(d_c))))
 
 
+def split_walls(mask: BoolImage, plane: PlaneFit, cam: PinholeCamera, world_from_cam: F64,
+                gap_m: float, min_px: int) -> list[BoolImage]:
+    """One plane's mask as separate walls: its connected parts (of at least ``min_px``
+    pixels), grouped while their extents along the plane (horizontal axis) overlap or lie
+    within ``gap_m`` of each other."""
+    n, comp = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    if n <= 2:
+        return [mask]
+    u_axis = wall_axes(plane.normal)[:, 0]
+    step = 2
+    sub = comp[::step, ::step]
+    vv, uu = np.nonzero(sub)
+    pts, z = ray_plane_points(cam, world_from_cam, plane.normal, plane.offset,
+                              np.stack([uu * step, vv * step], -1))
+    u = pts @ u_axis
+    lab = sub[vv, uu]
+    ok = z > 0
+    parts = []
+    for k in range(1, n):
+        sel = ok & (lab == k)
+        if np.count_nonzero(comp == k) < min_px or not sel.any():
+            continue
+        parts.append((float(u[sel].min()), float(u[sel].max()), k))
+    if len(parts) <= 1:
+        return [mask]
+    parts.sort()
+    groups: list[list[int]] = [[parts[0][2]]]
+    hi = parts[0][1]
+    for lo_k, hi_k, k in parts[1:]:
+        if lo_k > hi + gap_m:
+            groups.append([k])
+        else:
+            groups[-1].append(k)
+        hi = max(hi, hi_k)
+    if len(groups) == 1:
+        return [mask]
+    return [np.isin(comp, g) for g in groups]
+
+
 def mask_camera(color: PinholeCamera, scale: float) -> PinholeCamera:
     """The camera masks are computed in: the colour camera at ``scale``."""
     if scale == 1.0:
@@ -197,11 +245,15 @@ def plane_masks(obs: DepthObservation, planes: list[PlaneFit], color: PinholeCam
     for k, p in enumerate(planes):
         if p.kind != "vertical":
             continue
-        mask = clean_mask(label, k, scores[k], opts)
-        if not mask.any() or metric_area(mask, p, cam, world_from_color) < opts.min_area_m2:
+        whole = clean_mask(label, k, scores[k], opts)
+        if not whole.any():
             continue
-        if cam is not color:
-            mask = cv2.resize(mask.astype(np.uint8), (color.width, color.height),
-                              interpolation=cv2.INTER_NEAREST).astype(bool)
-        out.append((p, mask))
+        min_px = int(opts.min_area_fraction * cam.width * cam.height)
+        for mask in split_walls(whole, p, cam, world_from_color, opts.split_gap_m, min_px):
+            if metric_area(mask, p, cam, world_from_color) < opts.min_area_m2:
+                continue
+            if cam is not color:
+                mask = cv2.resize(mask.astype(np.uint8), (color.width, color.height),
+                                  interpolation=cv2.INTER_NEAREST).astype(bool)
+            out.append((p, mask))
     return out

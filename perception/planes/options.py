@@ -124,6 +124,11 @@ class MaskOptions(Options):
     min_area_fraction: float = Field(0.01, gt=0.0, lt=1.0)
     min_area_m2: float = Field(0.25, ge=0.0)
     max_range_m: float = Field(15.0, gt=0.0)
+    #: Connected parts of one plane's mask further apart than this along the plane (m) are
+    #: separate walls (two walls a few cm apart in depth, metres apart along the plane); closer
+    #: parts are one wall cut by an occluder (furniture is narrower). The tracker's
+    #: ``reacquire_gap_m`` is the same notion and has the same default.
+    split_gap_m: float = Field(3.0, gt=0.0)
 
 
 class DetectorOptions(Options):
@@ -149,8 +154,12 @@ class TrackerOptions(Options):
     max_offset_m: float = Field(0.3, gt=0.0)
     #: Mask overlap (after the plane-induced warp) that confirms an association.
     min_overlap: float = Field(0.3, ge=0.0, le=1.0)
-    #: A wall seen again within this in-plane gap of its known extent keeps its ID (m).
-    reacquire_gap_m: float = Field(1.0, ge=0.0)
+    #: A wall seen again within this in-plane gap of its known extent keeps its ID (m). Wide,
+    #: because a drone that turns away and back often sees another stretch of a long wall: at
+    #: 1.0 m, the default bench flight gave walls seen again 1.1 and 2.6 m from their known
+    #: extent new IDs (id_consistency 0.93 with perfect masks). Walls further apart along one
+    #: plane are distinct (``MaskOptions.split_gap_m``, the same notion, the same default).
+    reacquire_gap_m: float = Field(3.0, ge=0.0)
     #: Unseen this long: out of the live set (dormant); unseen ``forget_after_s``: forgotten.
     drop_after_s: float = Field(3.0, gt=0.0)
     forget_after_s: float = Field(120.0, gt=0.0)
