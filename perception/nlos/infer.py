@@ -229,11 +229,14 @@ class NlosEstimator:
         return True
 
     @torch.inference_mode()
-    def run_tokens(self, planes: Sequence[PlaneTokens], max_tokens: int | None = None
-                   ) -> NlosOutput:
-        """Raw network outputs (normalised units) for pre-patchified planes."""
-        batch = pack(planes, max_tokens).to(self.device)
-        return self.net(batch)
+    def run_tokens(self, planes: Sequence[PlaneTokens], max_tokens: int | None = None,
+                   prior: np.ndarray | None = None) -> NlosOutput:
+        """Raw network outputs (normalised units) for pre-patchified planes (``prior``:
+        ``m 2`` prior features, for ``center_offset`` models)."""
+        batch = pack(planes, max_tokens)
+        if prior is not None:
+            batch = batch.with_prior(prior)
+        return self.net(batch.to(self.device))
 
     def estimate(self, patches: Sequence[PlanePatch],
                  hidden_center: Sequence[float] | None = None) -> list[PlaneEstimate]:
@@ -255,11 +258,8 @@ class NlosEstimator:
         if not flat:
             raise InputError("no planes to estimate from: the sequence is empty")
         center = self._centers(steps, hidden_center) if self.needs_hidden_center else None
-        batch = pack([self.tokens(p) for p in flat], max_tokens)
-        if center is not None:
-            batch = batch.with_prior(self.norm.prior_features(center))
-        with torch.inference_mode():
-            out = self.net(batch.to(self.device))
+        out = self.run_tokens([self.tokens(p) for p in flat], max_tokens,
+                              None if center is None else self.norm.prior_features(center))
         pos = self.norm.decode_position(out.position.cpu().numpy().astype(np.float64), center)
         vel = self.norm.decode_velocity(out.velocity.cpu().numpy().astype(np.float64))
         lvp = self.norm.position_log_var_si(out.log_var_position.cpu().numpy().astype(np.float64))
