@@ -51,7 +51,6 @@ from perception.nlos.options import InferOptions, NlosOptions
 from perception.nlos.packing import PlaneTokens, pack, patchify_patch
 from perception.types import PlaneEstimate, PlanePatch
 
-
 log = logging.getLogger(__name__)
 
 

@@ -115,7 +115,7 @@ class Normalisation:
                 raise ValueError("position_offset must have 2 components")
             relative = d.get("relative_to_center", False)
             if not isinstance(relative, bool):
-                raise ValueError("relative_to_center must be true or false")
+                raise TypeError("relative_to_center must be true or false")
             return cls(off, float(d["position_scale"]), float(d["velocity_scale"]), relative)
         except (KeyError, TypeError, ValueError) as err:
             raise CheckpointError(f"{source}: bad 'normalisation' entry: {err}") from None

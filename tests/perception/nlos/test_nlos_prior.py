@@ -138,8 +138,12 @@ def test_centre_offset_training_beats_the_room_centre(synthetic_dataset, tmp_pat
     result = train(TrainOptions(data=synthetic_dataset, out=tmp_path / "run", preset="tiny",
                                 epochs=3, batch_size=8, lr=3e-3, warmup_steps=5,
                                 val_fraction=0.25, progress=False,
-                                model={"net": {"target": "center_offset"}}))
+                                model={"net": {"target": "center_offset"},
+                                       "loss": {"alpha": 0.0}}))
     assert result["rmse_position_m"] < 0.85 * result["baseline_center_position_m"]
+    # Without the velocity loss the velocity stays exactly "standing still".
+    assert result["rmse_velocity_mps"] == pytest.approx(result["baseline_zero_velocity_mps"],
+                                                        rel=1e-9)
     est = NlosEstimator(tmp_path / "run" / "best.safetensors", InferOptions(precision="fp32"))
     assert est.norm.relative_to_center and est.needs_hidden_center
     # The synthetic episodes share one room: the checkpoint records it as the fallback.
