@@ -131,6 +131,10 @@ class TrajectoryOptions(Options):
     #: Relay walls of the hidden space (seen through the opening) are looked at this many
     #: times as often as hall walls of the same area.
     hidden_relay_weight: float = pydantic.Field(4.0, ge=0)
+    #: Candidate gaze points drawn per control point; it looks at the first in sight. The
+    #: hidden room's walls are seen only through the opening, so most points drawn on them
+    #: are occluded: more candidates make a look through the opening likelier.
+    gaze_candidates: int = pydantic.Field(12, ge=1, le=512)
     #: Full turns inserted into a random trajectory, and their mean yaw rate.
     fast_yaw_segments: int = pydantic.Field(0, ge=0, le=20)
     fast_yaw_rate_dps: float = pydantic.Field(360.0, gt=0)
@@ -380,6 +384,7 @@ def _random(scene: Scene, o: TrajectoryOptions, duration: float, rng: np.random.
     # Consecutive control points lie at most this far apart, so the spline between them can
     # keep below max_speed_mps (draws that still exceed it are rejected below).
     step = 0.7 * o.max_speed_mps * (times[1] - times[0])
+    nc = o.gaze_candidates
     for _ in range(o.max_tries):
         pts: list[F64] = []
         for _ in range(o.control_points * 100):
@@ -402,8 +407,8 @@ def _random(scene: Scene, o: TrajectoryOptions, duration: float, rng: np.random.
             continue
         if np.linalg.norm(v, axis=1).max() > o.max_speed_mps:
             continue
-        # Per control point, 12 candidate points on relay walls facing it (area-weighted);
-        # it looks at the first one in sight (one batched occlusion test for all).
+        # Per control point, ``gaze_candidates`` points on relay walls facing it
+        # (area-weighted); it looks at the first one in sight (one batched occlusion test).
         cand, cand_n, ok = [], [], True
         for q in pts:
             facing = [k for k, r in enumerate(relays)
@@ -412,17 +417,17 @@ def _random(scene: Scene, o: TrajectoryOptions, duration: float, rng: np.random.
                 ok = False
                 break
             w = areas[facing] * weight[facing]
-            for k in rng.choice(len(facing), size=12, p=w / w.sum()):
+            for k in rng.choice(len(facing), size=nc, p=w / w.sum()):
                 r = relays[facing[int(k)]]
                 cand.append(r.points(rng.uniform(0.1, 0.9) * r.size[0],
                                      rng.uniform(0.1, 0.9) * r.size[1]))
                 cand_n.append(r.normal)
         if not ok:
             continue
-        cand = np.array(cand).reshape(len(pts), 12, 3)
-        blocked = rays.occluded(np.repeat(pts, 12, axis=0),
+        cand = np.array(cand).reshape(len(pts), nc, 3)
+        blocked = rays.occluded(np.repeat(pts, nc, axis=0),
                                 (cand + 1e-3 * np.array(cand_n).reshape(cand.shape))
-                                .reshape(-1, 3)).reshape(len(pts), 12)
+                                .reshape(-1, 3)).reshape(len(pts), nc)
         angles = []
         for q, c, b in zip(pts, cand, blocked):
             target = c[int(np.argmin(b))]  # the first in sight (or the first, if none is)
