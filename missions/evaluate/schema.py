@@ -121,6 +121,18 @@ def targets(doc: dict[str, Any]) -> dict[str, Any]:
         x, y = _mean(doc, a), _mean(doc, b)
         return None if x is None or y is None else bool(x < y)
 
+    pairs = {
+        "all_planes_better_than_one": ("ours", "ours_one_plane"),
+        "with_velocity_better_than_without": ("ours", "ours_no_velocity"),
+        "fusion_better_than_averaging": ("ours", "ours_no_optimisation"),
+        "weighted_fusion_better_than_averaging_untracked": ("ours_no_tracking",
+                                                            "ours_no_optimisation"),
+        "ours_better_than_paper_fusion": ("ours", "ours_paper_fusion"),
+        "ours_better_than_room_centre": ("ours", "room_centre"),
+        "ours_better_than_room_prior": ("ours", "room_prior"),
+        "ours_better_than_best_baseline": ("ours", out.get("best_baseline", "")),
+    }
+    out["paired"] = {k: paired_difference(doc, a, b) for k, (a, b) in pairs.items()}
     out["ablations"] = {
         "all_planes_better_than_one": better("ours", "ours_one_plane"),
         "with_velocity_better_than_without": better("ours", "ours_no_velocity"),
@@ -132,3 +144,19 @@ def targets(doc: dict[str, Any]) -> dict[str, Any]:
         "ours_better_than_room_prior": better("ours", "room_prior"),
     }
     return out
+
+
+def paired_difference(doc: dict[str, Any], a: str, b: str) -> dict[str, Any] | None:
+    """Per-trial RMSE_x of ``a`` minus ``b`` (mm) over the trials both ran: mean, its standard
+    error and whether it is resolved (|mean| > 2 standard errors). The methods run on the same
+    trials, so the paired difference is far less noisy than comparing the two means."""
+    ma, mb = doc["methods"].get(a) or {}, doc["methods"].get(b) or {}
+    xa, xb = ma.get("per_trial_rmse_x_mm"), mb.get("per_trial_rmse_x_mm")
+    if not xa or not xb or len(xa) != len(xb):
+        return None
+    import numpy as np
+
+    d = np.asarray(xa, float) - np.asarray(xb, float)
+    se = float(d.std(ddof=1) / math.sqrt(len(d))) if len(d) > 1 else math.inf
+    return {"mean_mm": float(d.mean()), "se_mm": se, "n": int(len(d)),
+            "resolved": bool(abs(float(d.mean())) > 2 * se)}

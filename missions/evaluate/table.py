@@ -98,6 +98,11 @@ def targets_lines(doc: dict[str, Any]) -> str:
         out.append(f"- ours vs best baseline ({t['best_baseline']}): "
                    f"{t['best_baseline_over_ours']:.2f}x better (target >= 3x: "
                    f"{'met' if t['beats_best_baseline_3x'] else 'MISSED'})")
+    p = (t.get("paired") or {}).get("ours_better_than_best_baseline")
+    if p:
+        out.append(f"  (paired RMSE_x difference ours - {t['best_baseline']}: "
+                   f"{p['mean_mm']:+.1f} ± {p['se_mm']:.1f} mm over {p['n']} trials, "
+                   f"{'resolved' if p['resolved'] else 'within noise'})")
     if "best_baseline_over_bcrb" in t:
         out.append(f"  (a tracker at the Bayesian bound would be "
                    f"{t['best_baseline_over_bcrb']:.2f}x better than the best baseline)")
@@ -110,8 +115,14 @@ def targets_lines(doc: dict[str, Any]) -> str:
                    "the centre; the Bayesian bound is the meaningful limit)")
     if "ours_over_bcrb" in t:
         out.append(f"- ours / Bayesian bound: {t['ours_over_bcrb']:.2f}")
+    paired = t.get("paired") or {}
     for k, v in (t.get("ablations") or {}).items():
-        out.append(f"- {k.replace('_', ' ')}: {'yes' if v else 'no' if v is not None else '-'}")
+        line = f"- {k.replace('_', ' ')}: {'yes' if v else 'no' if v is not None else '-'}"
+        p = paired.get(k)
+        if p:
+            line += (f" (paired difference {p['mean_mm']:+.1f} ± {p['se_mm']:.1f} mm over "
+                     f"{p['n']} trials: {'resolved' if p['resolved'] else 'within noise'})")
+        out.append(line)
     return "\n".join(out)
 
 

@@ -66,6 +66,18 @@ def test_targets_are_read_from_the_document():
     assert a["fusion_better_than_averaging"] is True
     assert t["crb_above_room_centre"] is False  # 8 mm against 2 m: the bound is informative
     assert t["best_baseline_over_bcrb"] == pytest.approx(50.0 / 6.0)
+    assert t["paired"]["all_planes_better_than_one"] is None  # no per-trial figures
+    doc = _doc()
+    doc["methods"]["ours"]["per_trial_rmse_x_mm"] = [20.0, 22.0, 18.0, 20.0]
+    doc["methods"]["ours_one_plane"]["per_trial_rmse_x_mm"] = [21.0, 23.0, 19.0, 21.5]
+    doc["methods"]["pacnet2023"]["per_trial_rmse_x_mm"] = [60.0, 10.0, 90.0, 40.0]
+    p = schema.targets(doc)["paired"]
+    one = p["all_planes_better_than_one"]
+    # a steady 1-1.5 mm gain on every trial is resolved although both spreads are larger
+    assert one["mean_mm"] == pytest.approx(-1.125) and one["n"] == 4 and one["resolved"]
+    assert p["ours_better_than_best_baseline"]["resolved"] is False  # noisy differences
+    doc["targets"] = schema.targets(doc)
+    assert "-1.1 ± 0.1 mm over 4 trials: resolved" in table.targets_lines(doc)
     doc = _doc()
     doc["crb_x_mm"] = {"mean": 3000.0, "std": 1.0}  # frames know less than the room prior
     doc["targets"] = schema.targets(doc)
