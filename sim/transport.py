@@ -93,11 +93,19 @@ through the opening.
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import hashlib
+import json
 import logging
+import os
+import tempfile
 import time
-from collections.abc import Iterable
+import zipfile
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Literal
+from pathlib import Path
+from typing import Any, Literal
 
 import numba as nb
 import numpy as np
@@ -175,6 +183,11 @@ class TransportOptions(Options):
     #: the pixel size (m) of the rasterisation that measures it.
     overlap_map: int = pydantic.Field(6, ge=2, le=32)
     overlap_pixel: float = pydantic.Field(0.03, gt=0.002, le=0.2)
+    #: Keep the person-independent precomputation in a persistent cache (see "Cache" in the
+    #: module docstring); False: always build.
+    cache: bool = True
+    #: Cache directory; None: ``$PATHFINDER_CACHE`` or ``~/.cache/pathfinder/transport``.
+    cache_dir: str | None = None
 
 
 @dataclass(frozen=True)
@@ -921,6 +934,132 @@ def _vis_table_kernel(x, n, xrect, targets, valid, cand_ptr, cand, origin, u, v,
     return out
 
 
+# --- the persistent cache of the precomputation ---------------------------------------------
+
+#: Bump when what the cache holds, or how, changes. The key also hashes the source of the
+#: modules that compute it, so any change of that code misses by itself.
+CACHE_FORMAT = 1
+#: The precomputed arrays the cache holds: everything slow that does not depend on the person
+#: (the rest of the set-up is rebuilt from the scene in well under a second).
+CACHED = ("radiosity", "sample_irradiance", "coarse_form_factors", "support", "resolvent",
+          "indirect_gather", "indirect_operator", "field_maps", "field_back", "field_light_vis",
+          "vis_table")
+#: Values of ``$PATHFINDER_CACHE`` that switch the cache off.
+CACHE_OFF = ("", "0", "off", "no", "false", "none")
+_SOURCES = ("transport.py", "radiosity.py", "raycast.py")
+_CODE_DIGEST: list[str] = []
+
+
+def cache_directory(options: TransportOptions) -> Path | None:
+    """Where the transport's cache lives (None: off): ``options.cache_dir``, else
+    ``$PATHFINDER_CACHE/transport``, else ``~/.cache/pathfinder/transport``."""
+    if not options.cache:
+        return None
+    if options.cache_dir is not None:
+        return Path(options.cache_dir).expanduser()
+    env = os.environ.get("PATHFINDER_CACHE")
+    if env is not None:
+        if env.strip().lower() in CACHE_OFF:
+            return None
+        return Path(env).expanduser() / "transport"
+    return Path.home() / ".cache" / "pathfinder" / "transport"
+
+
+def _feed(h: Any, obj: Any) -> None:
+    """Hash ``obj`` (arrays, dataclasses, sequences, plain values) into ``h``, with type tags
+    and lengths so that different structures never collide."""
+    if isinstance(obj, np.ndarray | np.generic):
+        a = np.ascontiguousarray(obj)
+        h.update(f"a{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    elif dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        h.update(f"d{type(obj).__name__}".encode())
+        for f in dataclasses.fields(obj):
+            h.update(f.name.encode())
+            _feed(h, getattr(obj, f.name))
+    elif isinstance(obj, list | tuple):
+        h.update(f"l{len(obj)}".encode())
+        for x in obj:
+            _feed(h, x)
+    elif obj is None or isinstance(obj, bool | int | float | str):
+        h.update(f"{type(obj).__name__}:{obj!r};".encode())
+    else:
+        raise TypeError(f"cannot hash a {type(obj).__name__} for the transport cache")
+
+
+def _code_digest() -> str:
+    if not _CODE_DIGEST:
+        h = hashlib.sha256()
+        here = Path(__file__).parent
+        for name in _SOURCES:
+            h.update(name.encode())
+            h.update((here / name).read_bytes())
+        h.update(f"numpy {np.__version__} numba {nb.__version__}".encode())
+        _CODE_DIGEST.append(h.hexdigest())
+    return _CODE_DIGEST[0]
+
+
+def cache_key(scene: Scene, options: TransportOptions) -> str:
+    """SHA-256 (hex) of everything the precomputation depends on: the scene as built (rects
+    with their geometry, albedo, texture, emission and flags; spaces, openings, ambient),
+    the transport options (the cache's own left out), the cache format and the code."""
+    h = hashlib.sha256(f"pathfinder-transport-cache {CACHE_FORMAT}".encode())
+    for f in dataclasses.fields(scene):
+        if f.name in ("name", "seed"):  # labels: the physics does not read them
+            continue
+        h.update(f.name.encode())
+        _feed(h, getattr(scene, f.name))
+    h.update(json.dumps(options.model_dump(mode="json", exclude={"cache", "cache_dir"}),
+                        sort_keys=True).encode())
+    h.update(_code_digest().encode())
+    return h.hexdigest()
+
+
+def load_cached(path: Path, key: str) -> dict[str, NDArray | None] | None:
+    """The cached arrays at ``path`` if it holds exactly the entry ``key``; None if there is
+    none, or (with a warning) if it is unreadable, truncated or for another key."""
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"][()]))
+            if meta.get("format") != CACHE_FORMAT or meta.get("key") != key:
+                raise ValueError("it was written for another key or format")
+            none = set(meta.get("none", []))
+            names = set(z.files) - {"meta"}
+            if names & none or names | none != set(CACHED):
+                raise ValueError(f"it holds {sorted(names)}, not {sorted(CACHED)}")
+            out: dict[str, NDArray | None] = {n: z[n] for n in names}  # reads (CRC checked)
+        out.update(dict.fromkeys(none))
+        return out
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
+        log.warning("transport cache: ignoring %s (%s); rebuilding it", path, err)
+        return None
+
+
+def save_cached(path: Path, key: str, arrays: dict[str, NDArray | None]) -> bool:
+    """Write the cache entry atomically (a temporary file renamed into place); a failure to
+    write only warns (the transport is built either way). True if written."""
+    meta = {"format": CACHE_FORMAT, "key": key,
+            "none": sorted(k for k, v in arrays.items() if v is None)}
+    data = {k: v for k, v in arrays.items() if v is not None}
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".npz")
+        with os.fdopen(fd, "wb") as f:
+            np.savez_compressed(f, meta=np.array(json.dumps(meta)), **data)
+        os.replace(tmp, path)
+        return True
+    except OSError as err:
+        log.warning("transport cache: cannot write %s (%s)", path, err)
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+        return False
+
+
+
 @dataclass
 class _Frame:
     """The person's optics of one frame (elements, their maps and radiance coefficients)."""
@@ -958,14 +1097,28 @@ class LightTransport:
             raise ScenarioError(f"scene {scene.name!r}: rect names must be unique, got {dup}")
         self.index = {n: k for k, n in enumerate(names)}
         t0 = time.perf_counter()
+        # The persistent cache: a hit fills _loaded with every array of CACHED, and _pre
+        # then hands them out in place of the computations, so both paths run the same code.
+        directory = cache_directory(opt)
+        self.cache_path = (directory / f"{cache_key(scene, opt)}.npz" if directory is not None
+                           else None)
+        self._loaded = (load_cached(self.cache_path, self.cache_path.stem)
+                        if self.cache_path is not None else None)
+        self._computed: dict[str, NDArray | None] = {}
+        self.cache_hit = self._loaded is not None
         self.rectset = RectSet.from_rects(scene.rects)
         self.patches = P = rad.make_patches(scene.rects, opt.patch_size, opt.relay_patch_size)
-        self.form_factors = F = rad.form_factors(P, self.rectset, opt.quadrature)
+        self._form_factors: F64 | None = None
         amb = np.asarray(scene.ambient, float)
         self.ambient = amb
-        h_amb = np.pi * rad.escape_fraction(F)[:, None] * amb if np.any(amb > 0) else None
-        self.radiosity = rad.solve_radiosity(F, P.albedo, np.pi * P.emission, h_amb,
-                                             opt.radiosity, opt.radiosity_iterations)
+
+        def solve() -> F64:
+            F = self.form_factors
+            h_amb = np.pi * rad.escape_fraction(F)[:, None] * amb if np.any(amb > 0) else None
+            return rad.solve_radiosity(F, P.albedo, np.pi * P.emission, h_amb, opt.radiosity,
+                                       opt.radiosity_iterations)
+
+        self.radiosity = self._pre("radiosity", solve)
         t1 = time.perf_counter()
         self._layout()
         self._background()
@@ -978,10 +1131,37 @@ class LightTransport:
         self._field()
         self._tables()
         t4 = time.perf_counter()
+        if self._loaded is None and self.cache_path is not None:
+            save_cached(self.cache_path, self.cache_path.stem, self._computed)
+        self._loaded, self._computed = None, {}
+        t5 = time.perf_counter()
         self.timings = {"radiosity_s": t1 - t0, "background_s": t2 - t1,
-                        "operators_s": t3 - t2, "field_s": t4 - t3}
-        log.info("transport of %r: %d patches, %d texels, %s", scene.name, len(P),
-                 self.n_texels, {k: round(v, 2) for k, v in self.timings.items()})
+                        "operators_s": t3 - t2, "field_s": t4 - t3, "cache_write_s": t5 - t4}
+        log.info("transport of %r: %d patches, %d texels, cache %s, %s", scene.name, len(P),
+                 self.n_texels, "hit" if self.cache_hit else
+                 ("off" if self.cache_path is None else "miss"),
+                 {k: round(v, 2) for k, v in self.timings.items()})
+
+    def _pre(self, name: str | tuple[str, ...], compute: Callable[[], Any]) -> Any:
+        """The precomputed array ``name`` (of CACHED; a tuple of names: a tuple of arrays):
+        from the cache entry when it was loaded, else computed (and kept for the entry)."""
+        names = name if isinstance(name, tuple) else (name,)
+        if self._loaded is not None:
+            values = tuple(self._loaded[k] for k in names)
+        else:
+            value = compute()
+            values = value if isinstance(name, tuple) else (value,)
+            self._computed.update(zip(names, values, strict=True))
+        return values if isinstance(name, tuple) else values[0]
+
+    @property
+    def form_factors(self) -> F64:
+        """The static radiosity's form factors (N, N) (computed on first use after a cache
+        hit: only the solve needs them)."""
+        if self._form_factors is None:
+            self._form_factors = rad.form_factors(self.patches, self.rectset,
+                                                  self.options.quadrature)
+        return self._form_factors
 
     # -- layout
     def _layout(self) -> None:
@@ -1054,6 +1234,17 @@ class LightTransport:
 
     # -- background
     def _background(self) -> None:
+        self.sample_irradiance = E = self._pre("sample_irradiance", self._gather_background)
+        self.emission_flat = np.concatenate([
+            np.broadcast_to(r.emission, (self.grids[r.name].rows * self.grids[r.name].cols, 3))
+            for r in self.scene.rects])
+        flat = self.rho_over_pi * (self.up_samples @ E.astype(np.float32)) + self.emission_flat
+        self.background_flat = flat.astype(np.float32)
+        self.background_flat.flags.writeable = False
+        self.background = self._views(self.background_flat)
+
+    def _gather_background(self) -> F64:
+        """Irradiance (S, 3) at every sample point: the final gather of the radiosity."""
         opt = self.options
         P = self.patches
         E = np.empty((len(self.sample_points), 3))
@@ -1072,14 +1263,7 @@ class LightTransport:
             if np.any(self.ambient > 0):
                 esc = np.clip(1 - G.sum(axis=1, dtype=np.float64), 0, 1)
                 E[s:s + 2048] += np.pi * esc[:, None] * self.ambient
-        self.sample_irradiance = E
-        self.emission_flat = np.concatenate([
-            np.broadcast_to(r.emission, (self.grids[r.name].rows * self.grids[r.name].cols, 3))
-            for r in self.scene.rects])
-        flat = self.rho_over_pi * (self.up_samples @ E.astype(np.float32)) + self.emission_flat
-        self.background_flat = flat.astype(np.float32)
-        self.background_flat.flags.writeable = False
-        self.background = self._views(self.background_flat)
+        return E
 
     def _views(self, flat: F32) -> dict[str, F32]:
         out = {}
@@ -1129,23 +1313,28 @@ class LightTransport:
         # The perturbation lives on its own, coarser patches: it is smooth over the room, and
         # its operators are read every frame.
         if opt.perturbation_patch_size == opt.patch_size and opt.relay_patch_size is None:
-            self.coarse, F = self.patches, self.form_factors
+            self.coarse = self.patches
+            F = self._pre("coarse_form_factors", lambda: self.form_factors)
         else:
             self.coarse = rad.make_patches(self.scene.rects, opt.perturbation_patch_size)
-            F = rad.form_factors(self.coarse, self.rectset, opt.quadrature)
+            F = self._pre("coarse_form_factors",
+                          lambda: rad.form_factors(self.coarse, self.rectset, opt.quadrature))
         self.coarse_form_factors = F
         P = self.coarse
-        self.support = self._patches_seeing(P, self.scene.hidden_space)
+        self.support = self._pre("support",
+                                 lambda: self._patches_seeing(P, self.scene.hidden_space))
         N = len(P)
-        # Resolvent columns: dH = (I - F rho)^-1 dH_direct, dH_direct nonzero on the support.
-        if opt.perturbation_bounces is None:
+
+        def resolvent() -> F32 | None:
+            # Columns of dH = (I - F rho)^-1 dH_direct, dH_direct nonzero on the support.
+            if opt.perturbation_bounces is not None:
+                return None
             cols = np.zeros((N, len(self.support)))
             cols[self.support, np.arange(len(self.support))] = 1.0
-            self.resolvent = np.stack([
-                np.linalg.solve(np.eye(N) - F * P.albedo[None, :, c], cols)
-                for c in range(3)]).astype(np.float32)          # (3, N, |S|)
-        else:
-            self.resolvent = None
+            return np.stack([np.linalg.solve(np.eye(N) - F * P.albedo[None, :, c], cols)
+                             for c in range(3)]).astype(np.float32)          # (3, N, |S|)
+
+        self.resolvent = self._pre("resolvent", resolvent)
         self._F32 = F.astype(np.float32)
         # Relay walls: gather points for the indirect term, upsampled to their texels.
         pts, nrm, prs, self.indirect_offset, self.indirect_shape = [], [], [], {}, {}
@@ -1162,19 +1351,19 @@ class LightTransport:
             self.indirect_shape[k] = (ir, ic)
             self.indirect_offset[k] = (m, m + ir * ic)
             m += ir * ic
-        if m:
-            self.indirect_gather = rad.gather_matrix(np.concatenate(pts), np.concatenate(nrm),
-                                                     np.concatenate(prs), P, self.rectset,
-                                                     opt.indirect_rays)
-        else:
-            self.indirect_gather = np.zeros((0, N), np.float32)
-        # Composite operator: the support's direct change -> the indirect points' irradiance.
-        if self.resolvent is not None:
-            self.indirect_operator = np.stack([
-                self.indirect_gather @ (P.albedo[:, c, None].astype(np.float32)
-                                        * self.resolvent[c]) for c in range(3)])
-        else:
-            self.indirect_operator = None
+        self.indirect_gather = self._pre("indirect_gather", lambda: (
+            rad.gather_matrix(np.concatenate(pts), np.concatenate(nrm), np.concatenate(prs), P,
+                              self.rectset, opt.indirect_rays)
+            if m else np.zeros((0, N), np.float32)))
+
+        def composite() -> F32 | None:
+            # The support's direct change -> the indirect points' irradiance.
+            if self.resolvent is None:
+                return None
+            return np.stack([self.indirect_gather @ (P.albedo[:, c, None].astype(np.float32)
+                                                     * self.resolvent[c]) for c in range(3)])
+
+        self.indirect_operator = self._pre("indirect_operator", composite)
         # Visibility of the person from each rect while they are inside the hidden space:
         # culled occluder lists (rect -> hidden space box).
         R = len(self.scene.rects)
@@ -1216,17 +1405,21 @@ class LightTransport:
         pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
         self.field_points = pts
         n, K = self.options.map_size, len(self.dirs)
-        maps = np.empty((len(pts), K, 3), np.float32)
-        back = np.zeros(len(pts))
         step = max(1, 400_000 // K)
-        for s in range(0, len(pts), step):
-            L, b = self._cast_maps(pts[s:s + step])
-            maps[s:s + step] = L
-            back[s:s + step] = b
+
+        def cast() -> tuple[F32, F64]:
+            maps = np.empty((len(pts), K, 3), np.float32)
+            back = np.zeros(len(pts))
+            for s in range(0, len(pts), step):
+                L, b = self._cast_maps(pts[s:s + step])
+                maps[s:s + step] = L
+                back[s:s + step] = b
+            return maps.reshape(len(pts), n, n, 3), back
+
+        self.field_maps, back = self._pre(("field_maps", "field_back"), cast)
         # A point inside furniture sees only back faces: left out of the interpolation.
         self.field_valid = back < 0.02
-        self.field_maps = maps.reshape(len(pts), n, n, 3)
-        self.field_light_vis = self._light_visibility(pts)
+        self.field_light_vis = self._pre("field_light_vis", lambda: self._light_visibility(pts))
 
     def _cast_maps(self, points: F64, among: NDArray | None = None) -> tuple[F32, F64]:
         """Background radiance (P, K, 3) without the lights' emission arriving at points
@@ -1250,11 +1443,10 @@ class LightTransport:
         x = np.concatenate([self.direct_points, P.centre[self.support]])
         nrm = np.concatenate([self.direct_normals, P.normal[self.support]])
         xr = np.concatenate([self.direct_rect, P.rect[self.support]]).astype(np.int32)
-        self.vis_table = _vis_table_kernel(np.ascontiguousarray(x), np.ascontiguousarray(nrm),
-                                           xr, self.field_points, self.field_valid,
-                                           self._cand_ptr, self._cand, self.rectset.origin,
-                                           self.rectset.u, self.rectset.v,
-                                           self.rectset.normal, self.rectset.size)
+        self.vis_table = self._pre("vis_table", lambda: _vis_table_kernel(
+            np.ascontiguousarray(x), np.ascontiguousarray(nrm), xr, self.field_points,
+            self.field_valid, self._cand_ptr, self._cand, self.rectset.origin, self.rectset.u,
+            self.rectset.v, self.rectset.normal, self.rectset.size))
         nd = len(self.direct_points)
         active = self.vis_table[:nd].any(axis=1)
         # Per relay wall, its direct samples that can see the hidden space at all.
