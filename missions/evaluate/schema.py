@@ -157,6 +157,8 @@ def paired_difference(doc: dict[str, Any], a: str, b: str) -> dict[str, Any] | N
     import numpy as np
 
     d = np.asarray(xa, float) - np.asarray(xb, float)
-    se = float(d.std(ddof=1) / math.sqrt(len(d))) if len(d) > 1 else math.inf
+    if len(d) < 2:
+        return None  # one trial has no spread to judge a difference by
+    se = float(d.std(ddof=1) / math.sqrt(len(d)))
     return {"mean_mm": float(d.mean()), "se_mm": se, "n": int(len(d)),
             "resolved": bool(abs(float(d.mean())) > 2 * se)}
