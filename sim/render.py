@@ -83,47 +83,46 @@ def _geometry_kernel(ids, table, plane_table, fx, fy, cx, cy, person_id, gl_dept
 
 
 @nb.njit(cache=True, nogil=True)
-def _bucket_kernel(codes, n_codes):  # pragma: no cover - compiled
-    """Counting sort of pixel indices by code (0 <= code < n_codes): (order, starts)."""
-    starts = np.zeros(n_codes + 1, np.int64)
-    for p in range(codes.size):
-        starts[codes[p] + 1] += 1
-    for k in range(n_codes):
-        starts[k + 1] += starts[k]
-    fill = starts[:-1].copy()
-    order = np.empty(codes.size, np.int64)
-    for p in range(codes.size):
-        k = codes[p]
-        order[fill[k]] = p
-        fill[k] += 1
-    return order, starts
-
-
-@nb.njit(cache=True, nogil=True)
-def _gather_kernel(idx, a, b, tex, c, dtex, dc, out):  # pragma: no cover - compiled
-    """Bilinear, edge-clamped texel fetch for the pixels ``idx`` of one rect, times a
-    bilinear fetch of its detail texture when ``dtex`` has more than one texel.
-    ``c``/``dc``: (texels per metre along a, along b, height, last column, last row, cols)."""
-    detail = dtex.shape[0] > 1
-    for q in range(idx.size):
-        p = idx[q]
-        v0, v1, v2 = _bilinear_at(a[p], b[p], tex, c)
-        if detail:
-            d0, d1, d2 = _bilinear_at(a[p], b[p], dtex, dc)
-            v0, v1, v2 = v0 * d0, v1 * d1, v2 * d2
-        out[p, 0], out[p, 1], out[p, 2] = v0, v1, v2
+def _compose_kernel(ids, a, b, tex, off, const, dtex, doff, dconst, has_detail, n_rects,
+                    person, background, grey, lum, out):  # pragma: no cover - compiled
+    """One pass over the pixels: rect pixels gather their texel bilinearly (times their
+    detail texture's, where ``has_detail``), person pixels show ``person``, the rest
+    ``background``; ``grey`` writes the luminance ``lum . rgb`` into ``out[:, 0]``. Returns
+    the number of person pixels (the caller checks it had a person radiance for them)."""
+    seen = 0
+    for p in range(ids.size):
+        k = ids[p]
+        if k < 0:
+            v0, v1, v2 = background[0], background[1], background[2]
+        elif k >= n_rects:
+            seen += 1
+            v0, v1, v2 = person[0], person[1], person[2]
+        else:
+            v0, v1, v2 = _bilinear_at(a[p], b[p], tex, off[k], const, k)
+            if has_detail[k]:
+                d0, d1, d2 = _bilinear_at(a[p], b[p], dtex, doff[k], dconst, k)
+                v0, v1, v2 = v0 * d0, v1 * d1, v2 * d2
+        if grey:
+            out[p, 0] = np.float32(v0) * lum[0] + np.float32(v1) * lum[1] \
+                + np.float32(v2) * lum[2]
+        else:
+            out[p, 0], out[p, 1], out[p, 2] = v0, v1, v2
+    return seen
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _bilinear_at(a, b, tex, c):  # pragma: no cover - compiled
-    x = min(max(a * c[0] - 0.5, 0.0), c[3])
-    y = min(max((c[2] - b) * c[1] - 0.5, 0.0), c[4])
+def _bilinear_at(a, b, tex, base, const, k):  # pragma: no cover - compiled
+    """Bilinear, edge-clamped texel of the texture starting at flat texel ``base``, with
+    rect k's lookup constants (texels per metre along a, along b, height, last column,
+    last row, cols)."""
+    x = min(max(a * const[k, 0] - 0.5, 0.0), const[k, 3])
+    y = min(max((const[k, 2] - b) * const[k, 1] - 0.5, 0.0), const[k, 4])
     x0, y0 = int(x), int(y)
-    cols = int(c[5])
-    dx = 1 if x0 < c[3] else 0
-    dy = cols if y0 < c[4] else 0
+    cols = int(const[k, 5])
+    dx = 1 if x0 < const[k, 3] else 0
+    dy = cols if y0 < const[k, 4] else 0
     fx, fy = x - x0, y - y0
-    i00 = y0 * cols + x0
+    i00 = base + y0 * cols + x0
     i10 = i00 + dy
     t0 = tex[i00, 0] + (tex[i00 + dx, 0] - tex[i00, 0]) * fx
     t1 = tex[i00, 1] + (tex[i00 + dx, 1] - tex[i00, 1]) * fx
@@ -132,13 +131,6 @@ def _bilinear_at(a, b, tex, c):  # pragma: no cover - compiled
     b1 = tex[i10, 1] + (tex[i10 + dx, 1] - tex[i10, 1]) * fx
     b2 = tex[i10, 2] + (tex[i10 + dx, 2] - tex[i10, 2]) * fx
     return t0 + (b0 - t0) * fy, t1 + (b1 - t1) * fy, t2 + (b2 - t2) * fy
-
-
-@nb.njit(cache=True, nogil=True)
-def _fill_kernel(idx, value, out):  # pragma: no cover - compiled
-    for q in range(idx.size):
-        for ch in range(3):
-            out[idx[q], ch] = value[ch]
 
 
 # ----------------------------------------------------------------------------- options
@@ -557,44 +549,108 @@ class SceneRenderer:
 
 
 # ----------------------------------------------------------------------------- radiance
+@dataclass(frozen=True)
+class TextureLayout:
+    """Where each rect's texels sit in one flat (texels, 3) array and how to look them up:
+    ``offset[k]`` the first texel of rect k, ``const[k]`` its lookup constants (texels per
+    metre along a, along b, height, last column, last row, columns)."""
+
+    offset: NDArray[np.int64]
+    const: F64
+
+    @classmethod
+    def of(cls, rects: list[Rect], shapes: list[tuple[int, int]]) -> TextureLayout:
+        """The layout of textures of (rows, cols) ``shapes``, concatenated in rect order."""
+        sizes = [rows * cols for rows, cols in shapes]
+        offset = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        const = np.array([[cols / r.size[0], rows / r.size[1], r.size[1], cols - 1.0,
+                           rows - 1.0, cols] for r, (rows, cols) in zip(rects, shapes,
+                                                                        strict=True)])
+        return cls(offset, const.reshape(-1, 6))
+
+
+class DetailTextures(dict):
+    """:func:`detail_textures`' result: rect index -> (flat detail texels, lookup constants),
+    which also packs itself once into one flat array for :func:`compose_radiance`."""
+
+    _packed: tuple | None = None
+
+    def packed(self, n_rects: int) -> tuple[F32, NDArray[np.int64], F64, NDArray[np.bool_]]:
+        """(texels (D, 3), offset (R,), constants (R, 6), has detail (R,)) of all rects."""
+        if self._packed is None or len(self._packed[1]) != n_rects:
+            self._packed = _pack_detail(self, n_rects)
+        return self._packed
+
+
+def _pack_detail(detail: Mapping[int, tuple[F32, F64]], n_rects: int
+                 ) -> tuple[F32, NDArray[np.int64], F64, NDArray[np.bool_]]:
+    offset = np.zeros(n_rects, np.int64)
+    const = np.zeros((n_rects, 6))
+    has = np.zeros(n_rects, np.bool_)
+    parts, n = [np.ones((1, 3), np.float32)], 1
+    for k, (tex, c) in sorted(detail.items()):
+        if len(tex) <= 1:
+            continue
+        offset[k], const[k], has[k] = n, c, True
+        parts.append(np.asarray(tex, np.float32))
+        n += len(tex)
+    return np.concatenate(parts), offset, const, has
+
+
 class RadianceAtlas:
-    """The per-rect radiance textures of one instant, looked up bilinearly per visible rect.
+    """The per-rect radiance textures of one instant, looked up bilinearly per pixel.
 
     Texel (i, j) of a rect of size (w, h) with (rows, cols) texels has its centre at wall
     coordinates a = (j + 0.5) w / cols, b = h - (i + 0.5) h / rows (row 0 at the top); lookups
     clamp to the edge texels. A rect missing from ``textures`` shows its own emission
-    (zero for non-emitters). The textures are used in place (no copy): per frame only the
-    pixels of the rects in view are touched (measured: concatenating a default scene's
-    textures into one atlas per frame costs more than the whole rest of a frame).
+    (zero for non-emitters). ``flat = (texels, layout)`` gives all rects' textures as one
+    flat array (the light transport's own, :class:`TextureLayout`): used in place, no copy.
+    Otherwise the textures of the rects in view are packed per view (measured: packing a
+    default scene's every texture per frame costs more than the rest of a frame).
     """
 
-    def __init__(self, rects: list[Rect], textures: Mapping[str, NDArray],
-                 detail: Mapping[int, NDArray] | None = None) -> None:
+    def __init__(self, rects: list[Rect], textures: Mapping[str, NDArray] | None = None,
+                 detail: Mapping[int, tuple[F32, F64]] | None = None,
+                 flat: tuple[F32, TextureLayout] | None = None) -> None:
         self.rects = rects
-        self.textures = textures
+        self.textures = textures or {}
         self.detail = detail or {}
         self.n_rects = len(rects)
-        self._flat: dict[int, tuple[F32, F64]] = {}
+        self.flat = flat
+        self._detail_packed: tuple | None = None
+
+    def packed(self, visible: NDArray[np.int64]
+               ) -> tuple[F32, NDArray[np.int64], F64]:
+        """(texels (T, 3), offset (R,), constants (R, 6)) holding at least the rects
+        ``visible`` (the others' entries are not to be read)."""
+        if self.flat is not None:
+            tex, layout = self.flat
+            return tex, layout.offset, layout.const
+        offset = np.zeros(self.n_rects, np.int64)
+        const = np.zeros((self.n_rects, 6))
+        parts, n = [np.zeros((1, 3), np.float32)], 1
+        for k in visible:
+            tex, c = self.texture(int(k))
+            offset[k], const[k] = n, c
+            parts.append(tex)
+            n += len(tex)
+        return np.concatenate(parts), offset, const
 
     def texture(self, k: int) -> tuple[F32, F64]:
         """Rect ``k``'s texels as (rows * cols, 3) float32 and its lookup constants."""
-        if k not in self._flat:
-            r = self.rects[k]
-            tex = self.textures.get(r.name)
-            if tex is None:
-                tex = np.asarray(r.emission, dtype=np.float32).reshape(1, 1, 3)
-            self._flat[k] = _flat_texture(r, tex)
-        return self._flat[k]
+        r = self.rects[k]
+        tex = self.textures.get(r.name)
+        if tex is None:
+            tex = np.asarray(r.emission, dtype=np.float32).reshape(1, 1, 3)
+        return _flat_texture(r, tex)
 
-    def gather(self, k: int, idx: NDArray[np.int64], a: NDArray, b: NDArray, out: F32) -> None:
-        """Write the bilinear radiance of rect ``k`` at wall coordinates (a[idx], b[idx])
-        into ``out[idx]`` (flat pixel arrays)."""
-        tex, const = self.texture(k)
-        dtex, dconst = self.detail.get(k, _NO_DETAIL)
-        if len(tex) == 1 and len(dtex) == 1:
-            _fill_kernel(idx, tex[0], out)
-        else:
-            _gather_kernel(idx, a, b, tex, const, dtex, dconst, out)
+    def detail_packed(self) -> tuple[F32, NDArray[np.int64], F64, NDArray[np.bool_]]:
+        """The detail textures packed (see :class:`DetailTextures`)."""
+        if isinstance(self.detail, DetailTextures):
+            return self.detail.packed(self.n_rects)
+        if self._detail_packed is None:
+            self._detail_packed = _pack_detail(self.detail, self.n_rects)
+        return self._detail_packed
 
 
 def _flat_texture(rect: Rect, tex: NDArray) -> tuple[F32, F64]:
@@ -607,10 +663,6 @@ def _flat_texture(rect: Rect, tex: NDArray) -> tuple[F32, F64]:
     w, h = rect.size
     const = np.array([cols / w, rows / h, h, cols - 1.0, rows - 1.0, cols])
     return np.ascontiguousarray(tex).reshape(-1, 3), const
-
-
-#: "No detail texture": one texel, never read.
-_NO_DETAIL = (np.ones((1, 3), np.float32), np.zeros(6))
 
 
 def _bilinear(grid: NDArray, rect: Rect, a: NDArray, b: NDArray) -> NDArray:
@@ -626,7 +678,7 @@ def _bilinear(grid: NDArray, rect: Rect, a: NDArray, b: NDArray) -> NDArray:
     return top * (1 - fy) + (grid[y1, x0] * (1 - fx) + grid[y1, x1] * fx) * fy
 
 
-def detail_textures(rects: list[Rect], grids: Mapping[str, Any]) -> dict[int, tuple[F32, F64]]:
+def detail_textures(rects: list[Rect], grids: Mapping[str, Any]) -> DetailTextures:
     """Per rect, the fine albedo texture's detail over the light transport's texel grid.
 
     The transport's radiance texels carry the mean albedo texture of each (few-cm) texel, so a
@@ -637,7 +689,7 @@ def detail_textures(rects: list[Rect], grids: Mapping[str, Any]) -> dict[int, tu
     """
     from sim.radiosity import texture_mean  # the transport's own texel averaging
 
-    out = {}
+    out = DetailTextures()
     for k, r in enumerate(rects):
         grid = grids.get(r.name)
         if r.texture is None or grid is None:
@@ -667,24 +719,22 @@ def compose_radiance(vis: Visibility, atlas: RadianceAtlas, person_radiance: NDA
     """
     n = atlas.n_rects
     ids = vis.ids.reshape(-1)
-    out = np.empty((ids.size, 3), dtype=np.float32)
-    order, starts = _bucket_kernel(ids + 1, n + 2)
-    a, b = vis.a.reshape(-1), vis.b.reshape(-1)
-    for code in np.flatnonzero(np.diff(starts)):
-        k = int(code) - 1
-        idx = order[starts[code]:starts[code + 1]]
-        if k < 0:
-            bg = np.zeros(3) if background is None else background
-            _fill_kernel(idx, np.asarray(bg, dtype=np.float32), out)
-        elif k == n:
-            if person_radiance is None:
-                raise ValueError("the person is in view but no person radiance was given")
-            _fill_kernel(idx, np.asarray(person_radiance, dtype=np.float32), out)
-        else:
-            atlas.gather(k, idx, a, b, out)
-    if grey:
-        return (out @ LUMINANCE).reshape(vis.ids.shape + (1,))
-    return out.reshape(vis.ids.shape + (3,))
+    if atlas.flat is not None:
+        visible = np.zeros(0, np.int64)
+    else:
+        counts = np.bincount(ids + 1, minlength=n + 2)
+        visible = np.flatnonzero(counts[1:n + 1])
+    tex, off, const = atlas.packed(visible)
+    dtex, doff, dconst, has = atlas.detail_packed()
+    out = np.empty((ids.size, 1 if grey else 3), dtype=np.float32)
+    bg = np.zeros(3, np.float32) if background is None else np.asarray(background, np.float32)
+    pr = (np.zeros(3, np.float32) if person_radiance is None
+          else np.asarray(person_radiance, np.float32))
+    seen = _compose_kernel(ids, vis.a.reshape(-1), vis.b.reshape(-1), tex, off, const, dtex,
+                           doff, dconst, has, n, pr, bg, grey, LUMINANCE, out)
+    if seen and person_radiance is None:
+        raise ValueError("the person is in view but no person radiance was given")
+    return out.reshape(vis.ids.shape + out.shape[1:])
 
 
 def luminance(radiance: NDArray) -> F32:

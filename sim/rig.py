@@ -44,6 +44,7 @@ from sim.render import (
     PersonGeometry,
     RadianceAtlas,
     SceneRenderer,
+    TextureLayout,
     Visibility,
     compose_radiance,
     detail_textures,
@@ -185,6 +186,14 @@ class SimRig:
             self._relay_kw = "relay" in inspect.signature(transport.radiance).parameters
         except (TypeError, ValueError):
             self._relay_kw = False
+        #: With the light transport's flat textures (sim/transport.py), frames read them in
+        #: place and the transport fills only the rects in view.
+        self.layout: TextureLayout | None = None
+        if grids and hasattr(transport, "radiance_flat") and hasattr(transport,
+                                                                     "background_flat"):
+            self.layout = TextureLayout.of(scene.rects, [(grids[r.name].rows,
+                                                          grids[r.name].cols)
+                                                         for r in scene.rects])
         self._parts: list[tuple[F64, NDArray[np.int64]]] | None = None
         if hasattr(person, "part_meshes") and hasattr(person, "part_transforms"):
             # Rigid parts placed per frame: far cheaper than re-meshing the union every frame,
@@ -278,22 +287,41 @@ class SimRig:
             return self.transport.radiance(person, relay=relay)  # type: ignore[call-arg]
         return self.transport.radiance(person)
 
-    def _atlas(self, person: PersonPose | None, relay: Sequence[str] | None = None,
+    def flat_textures(self, person: PersonPose, relay: Sequence[str] | None,
+                      rects: Sequence[int]) -> F32:
+        """The transport's flat radiance textures with the person, filled for ``rects``
+        (indices, the rects in view) only; ``relay`` as :meth:`textures`."""
+        return self.transport.radiance_flat(person, relay=relay,  # type: ignore[attr-defined]
+                                            rects=rects)
+
+    def _atlas(self, person: PersonPose | None, views: Sequence[Visibility] = (),
                detail: bool = True) -> RadianceAtlas:
+        """The radiance of the rects seen in ``views`` (all of them for the empty room)."""
         d = self.detail if detail else None
         if person is None:
             key = detail
             if key not in self._background_atlas:
-                self._background_atlas[key] = RadianceAtlas(self.scene.rects,
-                                                            self.transport.background, d)
+                flat = ((self.transport.background_flat, self.layout)  # type: ignore[attr-defined]
+                        if self.layout is not None else None)
+                self._background_atlas[key] = RadianceAtlas(
+                    self.scene.rects, None if flat else self.transport.background, d, flat)
             return self._background_atlas[key]
+        seen = self.visible_rects(*views)
+        relay = [self.scene.rects[k].name for k in seen if self.scene.rects[k].relay]
+        if self.layout is not None:
+            return RadianceAtlas(self.scene.rects, None, d,
+                                 (self.flat_textures(person, relay, seen), self.layout))
         return RadianceAtlas(self.scene.rects, self.textures(person, relay), d)
+
+    def visible_rects(self, *views: Visibility) -> list[int]:
+        """Indices of the rects seen in any of ``views``."""
+        n = len(self.scene.rects)
+        counts = sum(np.bincount(v.ids.reshape(-1) + 1, minlength=n + 2) for v in views)
+        return [int(k) for k in np.flatnonzero(counts[1:n + 1])]
 
     def relay_names(self, *views: Visibility) -> list[str]:
         """Names of the relay rects seen in any of ``views``."""
-        n = len(self.scene.rects)
-        counts = sum(np.bincount(v.ids.reshape(-1) + 1, minlength=n + 2) for v in views)
-        return [self.scene.rects[k].name for k in np.flatnonzero(counts[1:n + 1])
+        return [self.scene.rects[k].name for k in self.visible_rects(*views)
                 if self.scene.rects[k].relay]
 
     def view(self, t: float, camera: str = "color", with_person: bool = True,
@@ -307,7 +335,7 @@ class SimRig:
         person = self.person.pose(t) if with_person else None
         geometry = self.person_geometry(t, person) if person is not None else None
         vis = self.renderer.visibility(cam, pose, geometry)
-        atlas = self._atlas(person, self.relay_names(vis), detail)
+        atlas = self._atlas(person, [vis], detail)
         return View(cam, pose, vis, self._radiance(vis, atlas, person))
 
     def _radiance(self, vis: Visibility, atlas: RadianceAtlas,
@@ -364,7 +392,7 @@ class SimRig:
                                      so.stereo.rolling_shutter_row_s,
                                      so.stereo.rolling_shutter_bands, geometry)
                     for mount in (self.rig.body_from_left, self.rig.body_from_right)]
-        atlas = self._atlas(person, self.relay_names(vis, *svis), co.texture_detail)
+        atlas = self._atlas(person, [vis, *svis], co.texture_detail)
 
         rad = self._radiance(vis, atlas, person)
         self.color_sensor.expose(rad)

@@ -1709,15 +1709,18 @@ class LightTransport:
                             np.zeros(m), True)
 
     def radiance_flat(self, person: PersonPose | None, relay: Iterable[str] | None = None,
-                      reference: bool = False) -> F32:
-        """All radiance textures with the person present, flat (texels, 3) in rect order."""
+                      reference: bool = False, rects: Iterable[int] | None = None) -> F32:
+        """All radiance textures with the person present, flat (texels, 3) in rect order.
+        ``rects`` (indices) limits the work to those rects (e.g. the ones in view): the
+        others then hold the background, not the person's effect."""
         if person is None:
             return self.background_flat
         dH, walls = self.perturbation(person, relay, reference)
         P = self.coarse
         dE = np.zeros((self.n_texels, 3), np.float32)
-        for k, r in enumerate(self.scene.rects):
-            g = self.grids[r.name]
+        todo = range(len(self.scene.rects)) if rects is None else sorted({int(k) for k in rects})
+        for k in todo:
+            g = self.grids[self.scene.rects[k].name]
             o = int(self.texel_offset[k])
             srcs = walls.get(k)
             if srcs is None:
@@ -1725,8 +1728,14 @@ class LightTransport:
             for src, (sr, sc) in srcs:
                 _bilinear_add(np.ascontiguousarray(src, np.float32), sr, sc, dE, o, g.rows,
                               g.cols)
-        out = self.rho_over_pi * dE
-        out += self.background_flat
+        if rects is None:
+            out = self.rho_over_pi * dE
+            out += self.background_flat
+            return out
+        out = self.background_flat.copy()
+        for k in todo:
+            sl = self._texel_slice(k)
+            out[sl] = self.rho_over_pi[sl] * dE[sl] + self.background_flat[sl]
         return out
 
     def radiance(self, person: PersonPose | None, relay: Iterable[str] | None = None,

@@ -102,20 +102,23 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         rig.packet(k, stereo=False)
     # CPU time spent in the light transport's per-frame call, to split the frame's cost
     transport_cpu = [0.0]
-    textures = rig.textures
+    textures, flat_textures = rig.textures, rig.flat_textures
 
-    def timed_textures(*a: Any, **kw: Any) -> Any:
-        c = time.process_time()
-        out = textures(*a, **kw)
-        transport_cpu[0] += time.process_time() - c
-        return out
+    def timed(call: Any) -> Any:
+        def wrapped(*a: Any, **kw: Any) -> Any:
+            c = time.process_time()
+            out = call(*a, **kw)
+            transport_cpu[0] += time.process_time() - c
+            return out
+        return wrapped
 
-    rig.textures = timed_textures  # type: ignore[method-assign]
+    rig.textures = timed(textures)  # type: ignore[method-assign]
+    rig.flat_textures = timed(flat_textures)  # type: ignore[method-assign]
     wall, cpu = time.perf_counter(), time.process_time()
     for k in range(args.warmup, args.warmup + args.frames):
         rig.packet(k, stereo=False)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-    rig.textures = textures  # type: ignore[method-assign]
+    rig.textures, rig.flat_textures = textures, flat_textures  # type: ignore[method-assign]
 
     rects = rig.scene.rects
     relay = np.array([r.relay for r in rects] + [False, False])
