@@ -17,7 +17,10 @@ step, and the Fisher information of a frame needs only that pose, the room and t
 when the rebuilt camera trajectory no longer matches the stored poses (the trajectory
 generator changed since, as it did between the held-out set's writing and now), the bound is
 evaluated at the stored poses (``camera_error`` tells which; the runner records it) instead of
-dropping the trial. The person and the room must still match (``check_truth``).
+dropping the trial. The person and the room must still match (``check_truth``), and where the
+episode stores its frames the rig's frame rendered at a stored pose must reproduce the stored one
+(``frame_agreement``; measured on the held-out set: correlation 1.000 at the stored poses, 0.5-0.7
+at the rebuilt ones).
 The sensor's read noise is the episode's recorded ``meta.read_noise_e`` where present (it is
 drawn after the trajectory options, whose draws may change with the generator).
 """
@@ -142,3 +145,33 @@ def camera_error(rig: Any, t: np.ndarray, world_from_camera: np.ndarray) -> floa
     stored ``world_from_camera`` (S, 4, 4)."""
     cams = np.array([rig.camera_poses(float(x))["color"] for x in t])
     return float(np.max(np.abs(cams - np.asarray(world_from_camera))))
+
+
+#: Least correlation between a frame rendered at a stored pose and the stored frame.
+MIN_FRAME_AGREEMENT = 0.98
+
+
+def frame_agreement(rig: Any, t: float, world_from_camera: np.ndarray, frame: np.ndarray,
+                    seed: int = 0) -> float:
+    """Correlation between the rig's colour frame at ``t`` rendered with the camera at
+    ``world_from_camera`` (exposure metered on it, one noise draw, area-averaged to the stored
+    size) and the stored ``frame`` (rows, cols, C) in [0, 1]: ~1 when the room, the person, the
+    sensor and the pose are those the episode was generated with (the exposure, metered at
+    t = 0 by the generator, only scales it)."""
+    from missions.evaluate.framegen import downsample
+
+    pose = np.asarray(world_from_camera, np.float64)
+    own = rig.camera_poses
+    rig.camera_poses = lambda _t: {"color": pose}  # SimRig.view renders where this says
+    try:
+        view = rig.view(float(t))
+    finally:
+        del rig.camera_poses
+    sensor = rig.color_sensor
+    sensor.start_episode()
+    sensor.expose(view.radiance)
+    image = sensor.capture(view.radiance, np.random.default_rng(seed))
+    sensor.start_episode()
+    stored = np.asarray(frame, np.float32)
+    mine = downsample(image, stored.shape[:2]).astype(np.float32).reshape(stored.shape)
+    return float(np.corrcoef(mine.ravel(), stored.ravel())[0, 1])

@@ -188,7 +188,14 @@ def evaluate(opts: EvalOptions) -> tuple[dict[str, Any], Trajectories]:
 def _bounds(opts: EvalOptions, manifest: dict[str, Any], entries: list[dict[str, Any]],
             tr: Trajectories) -> tuple[dict[str, Any], Any, Any]:
     """The CRB and Bayesian bound of every trial (skipped when crb_frames is 0)."""
-    from missions.evaluate.rigs import EpisodeRebuildError, RigBuilder, camera_error, check_truth
+    from missions.evaluate.rigs import (
+        MIN_FRAME_AGREEMENT,
+        EpisodeRebuildError,
+        RigBuilder,
+        camera_error,
+        check_truth,
+        frame_agreement,
+    )
 
     info: dict[str, Any] = {"frames_per_trial": opts.crb_frames,
                             "resolution": list(opts.crb_resolution or []) or "full",
@@ -217,6 +224,7 @@ def _bounds(opts: EvalOptions, manifest: dict[str, Any], entries: list[dict[str,
             with h5py.File(root / e["file"], "r") as f:
                 meta = json.loads(f.attrs.get("meta", "{}"))
                 cams = f["steps/world_from_camera"][:]
+                first_frame = f["steps/frame"][0] if "steps/frame" in f else None
             rig = builder.rig(index, meta)
             check_truth(rig, tr.t[index], tr.truth[index], index)  # the person, the room
             steps = crb_mod.pick_steps(len(tr.t[index]), opts.crb_frames)
@@ -224,6 +232,13 @@ def _bounds(opts: EvalOptions, manifest: dict[str, Any], entries: list[dict[str,
             if not camera_error(rig, tr.t[index], cams) <= 1e-3:
                 poses = [cams[k] for k in steps]  # the trajectory generator changed since
                 replayed.append(index)
+                if first_frame is not None:
+                    corr = frame_agreement(rig, float(tr.t[index][0]), cams[0], first_frame)
+                    info.setdefault("replay_frame_agreement", {})[str(index)] = corr
+                    if not corr >= MIN_FRAME_AGREEMENT:
+                        raise EpisodeRebuildError(
+                            f"episode {index}: the frame rendered at its stored camera pose "
+                            f"does not reproduce the stored frame (correlation {corr:.3f})")
             b = crb_mod.trial_bound(rig, index, [float(tr.t[index][k]) for k in steps],
                                     tuple(opts.crb_resolution) if opts.crb_resolution else None,
                                     prior, poses)

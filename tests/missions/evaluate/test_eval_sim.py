@@ -140,3 +140,21 @@ def test_the_bound_at_replayed_camera_poses_is_the_rigs_own(tiny):
     assert trial_bound(rig, 1, times, (32, 24), poses=moved).crb_m != pytest.approx(own.crb_m)
     with pytest.raises(ValueError, match="poses for"):
         trial_bound(rig, 1, times, (32, 24), poses=poses[:1])
+
+
+def test_a_frame_rendered_at_the_stored_pose_reproduces_the_stored_frame(tiny):
+    from missions.evaluate.rigs import MIN_FRAME_AGREEMENT, frame_agreement
+
+    m = read_manifest(tiny["data"])
+    with h5py.File(tiny["data"] / "episodes" / "ep-000000.h5", "r") as f:
+        meta = json.loads(f.attrs["meta"])
+        t, cam = f["steps/t"][:], f["steps/world_from_camera"][:]
+        frames = f["steps/frame"][:].astype(np.float32)
+    rig = RigBuilder(m["config"]).rig(0, meta)
+    own = rig.camera_poses(float(t[1]))
+    assert frame_agreement(rig, float(t[1]), cam[1], frames[1]) >= MIN_FRAME_AGREEMENT
+    turned = cam[1].copy()
+    c, s = np.cos(0.6), np.sin(0.6)
+    turned[:3, :3] = turned[:3, :3] @ np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])  # yaw away
+    assert frame_agreement(rig, float(t[1]), turned, frames[1]) < MIN_FRAME_AGREEMENT
+    assert np.array_equal(rig.camera_poses(float(t[1]))["color"], own["color"])  # the rig's camera is restored
