@@ -23,8 +23,9 @@ any worker, in any order):
 4. the plane front-end (:mod:`perception.planes`: ``oracle`` = the simulator's ground-truth
    masks and planes, ``extracted`` = RANSAC on a RealSense-like noisy depth image) tracks,
    rectifies (``resolution_m`` per wall pixel) and differences the walls between consecutive
-   kept frames; the ``max_planes`` largest patches (valid pixels, at least ``min_plane_px`` a
-   side) are stored per step with the ground truth X(t), V(t) and the camera pose.
+   kept frames; the first ``max_planes`` patches (at least ``min_plane_px`` a side) in the
+   network's reading order (perception.nlos.selection: walls facing and nearest the hidden
+   space first) are stored per step with the ground truth X(t), V(t) and the camera pose.
 
 Choices the paper leaves open (written down):
 
@@ -292,11 +293,19 @@ def flight_scene(scene: Any) -> Any:
     return dataclasses.replace(scene, camera_space=scene.flight_space)
 
 
-def _select(patches: Iterable[Any], k: int, min_px: int) -> list[Any]:
-    """The ``k`` largest patches (valid pixels) with both sides at least ``min_px``."""
-    ok = [p for p in patches if min(p.valid.shape) >= min_px and p.valid.any()]
-    ok.sort(key=lambda p: (-int(np.count_nonzero(p.valid)), p.plane_id))
-    return ok[:k]
+def _select(patches: Iterable[Any], k: int, min_px: int,
+            hidden_center: tuple[float, float] | None = None) -> list[Any]:
+    """The first ``k`` patches with both sides at least ``min_px``, in the network's reading
+    order (perception.nlos.selection: walls facing and nearest the hidden space first)."""
+    from perception.nlos.selection import plane_order
+
+    ok = sorted((p for p in patches if min(p.valid.shape) >= min_px and p.valid.any()),
+                key=lambda p: p.plane_id)
+    if not ok:
+        return []
+    order = plane_order([p.world_from_plane for p in ok], [p.size_m for p in ok],
+                        [int(np.count_nonzero(p.valid)) for p in ok], hidden_center)
+    return [ok[i] for i in order[:k]]
 
 
 def _relay_signal(rig: Any, t: float, by_plane: dict[int, list[float]]
@@ -396,6 +405,8 @@ def _render_attempt(opts: GenerateOptions, index: int, attempt: int, base: Any |
                  .tolist()) if opts.signal_probes else set()
 
     rig.reset()
+    hidden_xy = tuple(float(v) for v in ((np.asarray(scene.hidden_space.hi, float)
+                                          + np.asarray(scene.hidden_space.lo, float)) / 2)[:2])
     steps: list[StepRecord] = []
     sig = base_sum = diff2 = level = 0.0
     diff_n = patches_seen = 0
@@ -413,7 +424,7 @@ def _render_attempt(opts: GenerateOptions, index: int, attempt: int, base: Any |
         if k == 0:
             continue  # seeds the difference images
         patches_seen += len(result.patches)
-        chosen = _select(result.patches, opts.max_planes, opts.min_plane_px)
+        chosen = _select(result.patches, opts.max_planes, opts.min_plane_px, hidden_xy)
         for p in chosen:
             v = p.valid
             diff2 += float(np.sum(p.diff[v].astype(np.float64) ** 2))

@@ -31,7 +31,7 @@ class PinholeCamera:
 
     @classmethod
     def from_fov(cls, width: int, height: int, hfov_deg: float, vfov_deg: float | None = None
-                 ) -> "PinholeCamera":
+                 ) -> PinholeCamera:
         """A centred camera with the given horizontal (and optionally vertical) field of view."""
         fx = (width / 2) / math.tan(math.radians(hfov_deg) / 2)
         fy = fx if vfov_deg is None else (height / 2) / math.tan(math.radians(vfov_deg) / 2)
@@ -52,7 +52,7 @@ class PinholeCamera:
         """Vertical field of view in degrees."""
         return math.degrees(2 * math.atan((self.height / 2) / self.fy))
 
-    def scaled(self, width: int, height: int) -> "PinholeCamera":
+    def scaled(self, width: int, height: int) -> PinholeCamera:
         """The same camera at another resolution (same field of view)."""
         sx, sy = width / self.width, height / self.height
         return PinholeCamera(width, height, self.fx * sx, self.fy * sy,

@@ -24,8 +24,9 @@ Choices where the paper is silent (written down):
   gives the right mean rate, and a late packet still counts). A packet without a colour frame
   on an estimation step is flagged ``no_color`` and the step is skipped.
 - Planes handed to the network: those the network can read (at least one patch of valid
-  pixels), largest valid area first, at most ``nlos.planes_per_step`` (default: the
-  checkpoint's own ``planes_per_step``, the paper's three).
+  pixels), in the checkpoint's ``plane_order`` (perception.nlos.selection: walls facing and
+  nearest the hidden space's centre first, or the paper's largest first), at most
+  ``nlos.planes_per_step`` (default: the checkpoint's own ``planes_per_step``, three).
 - While VIO (re-)initialises its pose is flagged unhealthy; the plane front-end then keeps the
   wall IDs but makes no patches, and fusion only predicts.
 """
@@ -45,6 +46,7 @@ from perception.config import Options
 from perception.errors import InputError
 from perception.fusion import FusionOptions, PersonFuser
 from perception.nlos.options import InferOptions
+from perception.nlos.selection import plane_order
 from perception.planes.frontend import PlanesFrontend, PlanesResult
 from perception.planes.options import PlanesOptions
 from perception.types import PersonEstimate, PlaneEstimate, PlanePatch, PoseEstimate, SensorPacket
@@ -247,7 +249,15 @@ class PerceptionPipeline:
         return PoseEstimate(float(packet.t), T, np.zeros(3), TRUTH_COV.copy(), True, "truth")
 
     def _choose(self, patches: tuple[PlanePatch, ...]) -> list[PlanePatch]:
-        """The largest patches the network can read, at most ``planes_per_step``."""
+        """The patches the network reads, in its ``plane_order``, at most ``planes_per_step``."""
         usable = [p for p in patches if self.estimator.usable(p)]
-        usable.sort(key=lambda p: int(np.count_nonzero(p.valid)), reverse=True)
-        return usable[:self.planes_per_step]
+        if not usable:
+            return []
+        opts = getattr(self.estimator, "opts", None)
+        centre = None
+        if getattr(opts, "plane_order", "largest") == "hidden_first" and \
+                hasattr(self.estimator, "prior_center"):
+            centre = self.estimator.prior_center()
+        order = plane_order([p.world_from_plane for p in usable], [p.size_m for p in usable],
+                            [int(np.count_nonzero(p.valid)) for p in usable], centre)
+        return [usable[i] for i in order[:self.planes_per_step]]

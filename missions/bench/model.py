@@ -6,8 +6,8 @@ generated into ``--cache`` (resumable: a second run reuses them) or a temporary 
 with the training data set's generator options when its manifest is reachable (else the
 defaults and the flags). Or ``--data`` names an existing data set to score as it is.
 
-Per plane fed to the network (the ``planes_per_step`` largest usable ones, as in training),
-in the plane's frame (u along the wall, n out of it; floor positions):
+Per plane fed to the network (the first ``planes_per_step`` usable ones in the checkpoint's
+``plane_order``, as in training), in the plane's frame (u along the wall, n out of it; floor positions):
 
 - ``rmse_x_m``: RMS of the 2-D position error ``|X_m - X|`` of the network (m);
 - ``centre_rmse_x_m``: the same for predicting the hidden room's centre;
@@ -95,7 +95,8 @@ def score(estimator: Any, root: Path, batch: int = 16) -> dict[str, Any]:
     from perception.nlos.data import NlosStepDataset, plane_targets, read_manifest
 
     manifest = read_manifest(root)
-    ds = NlosStepDataset(root, estimator.opts.net, planes_per_step=estimator.opts.planes_per_step)
+    ds = NlosStepDataset(root, estimator.opts.net, planes_per_step=estimator.opts.planes_per_step,
+                         plane_order=estimator.opts.plane_order)
     truth: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for e in ds.entries:
         with h5py.File(root / e["file"], "r") as f:

@@ -83,6 +83,7 @@ from perception.nlos.checkpoint import atomic_write_text
 from perception.nlos.normalise import Normalisation
 from perception.nlos.options import NetOptions
 from perception.nlos.packing import PackedBatch, PlaneTokens, pack, patchify
+from perception.nlos.selection import plane_order
 from perception.types import PlanePatch
 
 log = logging.getLogger(__name__)
@@ -501,14 +502,16 @@ class TrainBatch:
 class NlosStepDataset(torch.utils.data.Dataset):
     """Streams steps from a data set's episode files (opened lazily, per worker process).
 
-    Item ``i`` is a ``StepSample`` with the ``planes_per_step`` largest usable planes of a
-    step (by valid pixels; a plane must hold at least one patch). Only the small per-plane
+    Item ``i`` is a ``StepSample`` with the first ``planes_per_step`` usable planes of a step
+    in ``plane_order`` (perception.nlos.selection; a plane must hold at least one patch). Only the small per-plane
     tables are read up front; images are read from disk item by item.
     """
 
     def __init__(self, root: str | Path, net: NetOptions, *, episodes: Sequence[int] | None = None,
-                 planes_per_step: int = 3, verify: bool = True):
+                 planes_per_step: int = 3, verify: bool = True,
+                 plane_order: str = "hidden_first"):
         self.root, self.net, self.k = Path(root), net, planes_per_step
+        self.order = plane_order
         manifest = read_manifest(self.root)
         entries = manifest["episodes"]
         if episodes is not None:
@@ -545,6 +548,7 @@ class NlosStepDataset(torch.utils.data.Dataset):
                     shape = f["planes/shape"][:]
                     valid_px = f["planes/valid_px"][:]
                     T = f["planes/world_from_plane"][:]
+                    size_m = f["planes/size_m"][:]
                     self._tables[int(e["index"])] = {
                         k: f[f"planes/{k}"][:] for k in ("plane_id", "t", "size_m", "size_px")
                     } | {"shape": shape, "world_from_plane": T}
@@ -559,7 +563,8 @@ class NlosStepDataset(torch.utils.data.Dataset):
                 rows = rows[usable[rows]]
                 if rows.size == 0:
                     continue
-                rows = rows[np.argsort(-valid_px[rows], kind="stable")][: self.k]
+                hc = self.room_center[e["index"]] if self.order == "hidden_first" else None
+                rows = rows[plane_order(T[rows], size_m[rows], valid_px[rows], hc)][: self.k]
                 tp, tv = plane_targets(T[rows], X[s], V[s])
                 c = self.room_center[e["index"]]
                 tc, _ = plane_targets(T[rows], [c[0], c[1], 0.0], np.zeros(3))

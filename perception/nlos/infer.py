@@ -179,6 +179,14 @@ class NlosEstimator:
         """The hidden space's centre (world x, y, m) used when a call gives none."""
         self.hidden_center = None if center_xy is None else _check_center(center_xy)
 
+    def prior_center(self) -> np.ndarray | None:
+        """The hidden space's centre this estimator assumes (set, else the checkpoint's
+        training rooms' centre), or None."""
+        if self.hidden_center is not None:
+            return self.hidden_center
+        fallback = (self.config.get("prior") or {}).get("default_hidden_center")
+        return None if fallback is None else np.asarray(fallback, np.float64)
+
     def _centers(self, steps: Sequence[Sequence[PlanePatch]], hidden_center) -> np.ndarray:
         """Per plane (flattened over the steps) the centre in its frame: ``m 2`` (m)."""
         if hidden_center is None:

@@ -81,6 +81,9 @@ class NlosOptions(Options):
     loss: LossOptions = LossOptions()
     #: Planes per step the network reads (the paper: the three largest).
     planes_per_step: int = pydantic.Field(3, ge=1, le=64)
+    #: Which planes those are (perception.nlos.selection): "hidden_first", the walls facing and
+    #: nearest the hidden space's centre (ours), or "largest", the paper's.
+    plane_order: Literal["hidden_first", "largest"] = "hidden_first"
     #: Token budget of one packed training sequence (several steps share one sequence).
     max_tokens_per_sequence: int = pydantic.Field(512, ge=1)
 

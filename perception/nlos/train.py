@@ -282,9 +282,11 @@ def _train(topts: TrainOptions, d: Dist) -> dict[str, Any]:
     train_eps, val_eps = split_episodes(indices, topts.val_fraction, topts.seed)
     verify = topts.verify and d.main  # one rank hashes the files
     train_ds = NlosStepDataset(topts.data, opts.net, episodes=train_eps,
-                               planes_per_step=opts.planes_per_step, verify=verify)
+                               planes_per_step=opts.planes_per_step, verify=verify,
+                               plane_order=opts.plane_order)
     val_ds = NlosStepDataset(topts.data, opts.net, episodes=val_eps,
-                             planes_per_step=opts.planes_per_step, verify=verify) \
+                             planes_per_step=opts.planes_per_step, verify=verify,
+                             plane_order=opts.plane_order) \
         if val_eps else None
     if len(train_ds) == 0:
         raise TrainError(f"{topts.data}: no training step has a plane of at least "

@@ -52,10 +52,11 @@ def test_round_trip_of_planes_and_ground_truth(tmp_path, tiny):
     m = read_manifest(tmp_path)
     assert m["scenario"] == "unit" and m["seed"] == 0 and m["code_version"]
     assert m["episodes"][0]["steps"] == 2 and m["episodes"][0]["planes"] == 8
-    ds = NlosStepDataset(tmp_path, tiny.net, planes_per_step=3)
+    ds = NlosStepDataset(tmp_path, tiny.net, planes_per_step=3, plane_order="largest")
     assert len(ds) == 2
     got = ds.read_planes(0)
-    # The three largest by valid pixels: (40, 24), (20, 30), (9, 60); not the 16x16.
+    # The paper's order, the three largest by valid pixels: (40, 24), (20, 30), (9, 60); not
+    # the 16x16 (perception.nlos.selection's own tests cover the hidden-first order).
     assert [p.plane_id for p in got] == [1, 0, 3]
     src = ep.steps[0].planes[1]
     np.testing.assert_array_equal(got[0].image, src.image)
