@@ -161,7 +161,6 @@ def frame_agreement(rig: Any, t: float, world_from_camera: np.ndarray, frame: np
     from missions.evaluate.framegen import downsample
 
     pose = np.asarray(world_from_camera, np.float64)
-    own = rig.camera_poses
     rig.camera_poses = lambda _t: {"color": pose}  # SimRig.view renders where this says
     try:
         view = rig.view(float(t))

@@ -160,5 +160,5 @@ def paired_difference(doc: dict[str, Any], a: str, b: str) -> dict[str, Any] | N
     if len(d) < 2:
         return None  # one trial has no spread to judge a difference by
     se = float(d.std(ddof=1) / math.sqrt(len(d)))
-    return {"mean_mm": float(d.mean()), "se_mm": se, "n": int(len(d)),
+    return {"mean_mm": float(d.mean()), "se_mm": se, "n": len(d),
             "resolved": bool(abs(float(d.mean())) > 2 * se)}
