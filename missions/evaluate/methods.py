@@ -7,18 +7,24 @@ those per-plane estimates (``perception.fusion``):
 
 - ``ours``: all planes, inverse-variance weighted least squares with outlier rejection, then
   the constant-velocity Kalman filter with position and velocity (DPP-T) measurements;
-- ``ours_one_plane``: the largest plane only (valid pixels), same tracker;
+- ``ours_one_plane``: the first plane the network reads only, same tracker;
 - ``ours_no_velocity``: a network trained without the velocity loss when one is given
   (``--checkpoint-no-velocity``), else the same network with the fusion ignoring the velocity
   stream; either way the Kalman filter gets positions only (its velocity is then the filter's);
-- ``ours_no_optimisation``: the mean of the three largest planes per step, no weighting, no
-  tracking (the paper's "w/o optimization");
+- ``ours_no_optimisation``: the mean of the first three planes read per step, no weighting,
+  no tracking (the paper's "w/o optimization");
 - ``ours_paper_fusion``: the paper's optimisation (largest plane as reference, the second and
   third reflected across their planes when that agrees better), per step, no tracking -- the
   paper's pipeline as published;
 - ``ours_no_tracking`` (extra): our weighted fusion per step without the Kalman filter, which
   splits "fusion better than averaging" into the combination and the tracking;
-- ``planes_k``: ``ours`` fed only the ``k`` largest planes (the paper's planes figure).
+- ``planes_k``: ``ours`` fed only the first ``k`` planes read (the paper's planes figure).
+
+Reading order: the network's ``plane_order`` option (perception.nlos.selection): the paper
+ranks planes by size ("the three largest"), ``hidden_first`` puts the walls facing and nearest
+the hidden room first (they carry ~100x the person's signal of the hall's walls in our
+scenes); the evaluation follows the network, and records which (``checkpoint.plane_order``).
+Within the three planes, the paper's fusion still takes the largest as its reference.
 
 The hidden room's centre (``room_center`` of the episode, what a floor plan gives) is handed to
 the network per trial: a ``center_offset`` network predicts the person's offset from it (a
@@ -41,7 +47,7 @@ from numpy.typing import NDArray
 
 from missions.evaluate.episodes import EvalEpisode
 from perception.fusion import FusionOptions, PersonFuser
-from perception.types import PlaneEstimate
+from perception.types import PlaneEstimate, PlanePatch
 
 F64 = NDArray[np.float64]
 
@@ -65,30 +71,57 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("ours", "All planes"),
     Variant("ours_one_plane", "One plane", {"mode": "largest"}, max_planes=1),
     Variant("ours_no_velocity", "w/o velocity", {"use_velocity": False}, network="no_velocity"),
-    Variant("ours_no_optimisation", "w/o optimisation", {"mode": "mean3", "track": False}),
-    Variant("ours_paper_fusion", "Paper's fusion", {"mode": "paper", "track": False}),
+    Variant("ours_no_optimisation", "w/o optimisation", {"mode": "mean3", "track": False},
+            max_planes=3),
+    Variant("ours_paper_fusion", "Paper's fusion", {"mode": "paper", "track": False},
+            max_planes=3),
     Variant("ours_no_tracking", "w/o tracking (extra)", {"track": False}),
 )
 
 
 def planes_variant(k: int) -> Variant:
-    """``ours`` fed the ``k`` largest planes of each step."""
+    """``ours`` fed the first ``k`` planes of each step in reading order."""
     return Variant(f"planes_{k}", f"{k} planes", max_planes=k)
 
 
+def reading_order(estimator: Any) -> str:
+    """The order the network reads a step's planes in (its ``plane_order`` option:
+    ``hidden_first`` or the paper's ``largest``; networks without the option: ``largest``)."""
+    return str(getattr(getattr(estimator, "opts", None), "plane_order", "largest"))
+
+
+def order_planes(planes: Sequence[PlanePatch], order: str, hidden_center: NDArray
+                 ) -> list[PlanePatch]:
+    """A step's planes in reading order (perception.nlos.selection; ``largest``: by valid
+    pixels, as the paper ranks them)."""
+    if len(planes) < 2:
+        return list(planes)
+    from perception.nlos.selection import plane_order
+
+    idx = plane_order(np.stack([p.world_from_plane for p in planes]),
+                      np.array([p.size_m for p in planes], np.float64),
+                      np.array([int(p.valid.sum()) for p in planes]),
+                      hidden_center if order == "hidden_first" else None)
+    return [planes[i] for i in idx]
+
+
 def plane_estimates(estimator: Any, episode: EvalEpisode) -> list[list[PlaneEstimate]]:
-    """The network's estimates for every usable plane of every step, largest first."""
+    """The network's estimates for every usable plane of every step, in the network's reading
+    order (so "one plane", "the three planes" and the planes study take the planes it reads
+    first)."""
     if hasattr(estimator, "set_hidden_center"):
         # a ``center_offset`` network predicts the offset from the hidden room's centre, which
         # the episode records (the scene's floor plan gives it at run time); others ignore it
         estimator.set_hidden_center(episode.room_center)
-    usable = [[p for p in step if estimator.usable(p)] for step in episode.planes]
+    order = reading_order(estimator)
+    usable = [order_planes([p for p in step if estimator.usable(p)], order, episode.room_center)
+              for step in episode.planes]
     out: list[list[PlaneEstimate]] = [[] for _ in usable]
     order = [s for s, step in enumerate(usable) if step]
     for i in range(0, len(order), STEPS_PER_CALL):
         chunk = order[i:i + STEPS_PER_CALL]
         for s, est in zip(chunk, estimator.estimate_steps([usable[s] for s in chunk])):
-            out[s] = sorted(est, key=lambda e: -e.area_px)
+            out[s] = list(est)  # input order: the reading order
     return out
 
 

@@ -117,6 +117,7 @@ def evaluate(opts: EvalOptions) -> tuple[dict[str, Any], Trajectories]:
     if not ckinfo["held_out"]:
         log.warning("%s was generated with the training data's seed and scenario: these are "
                     "training episodes, not held-out ones", opts.data)
+    ckinfo["plane_order"] = methods.reading_order(estimator)
     ckinfo["no_velocity"] = ("a network trained without the velocity loss: "
                              f"{opts.checkpoint_no_velocity}" if nv is not None else
                              "the same network, fused without the velocity stream")

@@ -143,3 +143,27 @@ def test_room_prior_leaves_the_trial_out():
     assert np.allclose(out[0][0], c + 1.0 / 3.0) and out[0][0].shape == (2, 2)
     assert np.allclose(out[1][0], c + 2.0) and np.all(out[1][1] == 0.0)
     assert np.allclose(room_prior({5: offsets[0]})[5][0], c)  # one trial: the centre
+
+
+def test_planes_are_taken_in_the_networks_reading_order():
+    from types import SimpleNamespace
+
+    from missions.evaluate.methods import order_planes, reading_order
+    from perception.types import PlanePatch
+
+    def wall(pid: int, x: float, px: int) -> PlanePatch:
+        T = np.eye(4)
+        T[:3, :3] = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # n = +x
+        T[0, 3] = x
+        valid = np.zeros((8, 8), bool)
+        valid.flat[:px] = True
+        img = np.zeros((8, 8, 3), np.float32)
+        return PlanePatch(pid, 0.0, img, img, valid, T, (2.0, 2.0), (8, 8))
+
+    facing, behind = wall(1, 0.0, 10), wall(2, 5.0, 60)  # the centre (2, 0) is in front of 1
+    centre = np.array([2.0, 0.0])
+    assert [p.plane_id for p in order_planes([behind, facing], "hidden_first", centre)] == [1, 2]
+    assert [p.plane_id for p in order_planes([facing, behind], "largest", centre)] == [2, 1]
+    assert reading_order(SimpleNamespace(opts=SimpleNamespace(plane_order="hidden_first"))) \
+        == "hidden_first"
+    assert reading_order(SimpleNamespace(opts=SimpleNamespace())) == "largest"
