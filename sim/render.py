@@ -8,7 +8,10 @@ colour of every pixel is exactly one rect's code; the person's mesh gets its own
 gives the ID image and the depth buffer. Per pixel the camera ray is then intersected with the
 plane of its rect analytically (exact depth, exact wall coordinates
 ``(a, b) = ((p - origin).u, (p - origin).v)``), and the radiance texel is gathered bilinearly
-from the transport's textures. Plane masks come for free (``plane_id`` of the rect).
+from the transport's textures, in one pass over the pixels (:func:`compose_radiance`):
+the transport's textures are read in place from its one flat texel array
+(:class:`TextureLayout`), the static fine-albedo detail from one array packed once
+(:class:`DetailTextures`). Plane masks come for free (``plane_id`` of the rect).
 
 Conventions: cameras are OpenCV optical frames (x right, y down, z forward) with pixel centres
 at integer coordinates; pyrender's OpenGL camera (x right, y up, z back, pixel centres at half

@@ -7,8 +7,10 @@ One camera step ``index`` at ``t = t0 + index / rate`` (s, the run's clock):
    composed with each camera's mounting on the body;
 2. per camera, one visibility pass (rect IDs, exact depth, wall coordinates; see
    :mod:`sim.render`); the person's mesh is built and drawn only if it may be in view;
-3. the light transport's radiance textures with the person, restricted to the relay walls
-   in view (the NLOS signal is in them), gathered per pixel -- the colour camera's linear RGB,
+3. the light transport's radiance textures with the person, computed for the rects in view
+   only (the fine direct term for the relay walls among them, where the NLOS signal is),
+   read in place from the transport's flat texel array and gathered per pixel in one pass
+   (:func:`sim.render.compose_radiance`) -- the colour camera's linear RGB,
    the stereo pair's luminance -- with the fine albedo texture as a static multiplicative
    detail over the transport's coarser texels;
 4. the sensor model (:mod:`sim.sensor`) turns radiance into 8-bit frames, with noise drawn from
@@ -299,19 +301,23 @@ class SimRig:
         """The radiance of the rects seen in ``views`` (all of them for the empty room)."""
         d = self.detail if detail else None
         if person is None:
-            key = detail
-            if key not in self._background_atlas:
-                flat = ((self.transport.background_flat, self.layout)  # type: ignore[attr-defined]
-                        if self.layout is not None else None)
-                self._background_atlas[key] = RadianceAtlas(
-                    self.scene.rects, None if flat else self.transport.background, d, flat)
-            return self._background_atlas[key]
+            return self.background_atlas(detail)
         seen = self.visible_rects(*views)
         relay = [self.scene.rects[k].name for k in seen if self.scene.rects[k].relay]
         if self.layout is not None:
             return RadianceAtlas(self.scene.rects, None, d,
                                  (self.flat_textures(person, relay, seen), self.layout))
         return RadianceAtlas(self.scene.rects, self.textures(person, relay), d)
+
+    def background_atlas(self, detail: bool = True) -> RadianceAtlas:
+        """The empty room's radiance (static: built once per ``detail``)."""
+        if detail not in self._background_atlas:
+            flat = ((self.transport.background_flat, self.layout)  # type: ignore[attr-defined]
+                    if self.layout is not None else None)
+            self._background_atlas[detail] = RadianceAtlas(
+                self.scene.rects, None if flat else self.transport.background,
+                self.detail if detail else None, flat)
+        return self._background_atlas[detail]
 
     def visible_rects(self, *views: Visibility) -> list[int]:
         """Indices of the rects seen in any of ``views``."""

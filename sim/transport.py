@@ -65,6 +65,25 @@ f. relay walls in view: ``dH(x) = dH_direct(x) + sum_j G(x, j) rho_j dH_j`` (G: 
    walls not in view) take their patches' ``dH``; all bilinearly upsampled to the texels:
    ``L = L_bg + rho dH / pi``.
 
+Cache. Steps 1-3 depend only on the scene and the options and take ~30 s for the default
+scene (13 s on a quiet machine), so their slow arrays (``CACHED``: the radiosity, the
+gathered background irradiance, the perturbation's form factors, support, resolvent and
+gather operators, the radiance field and the visibility tables) are kept in a persistent
+cache: one ``.npz`` per scene (numpy arrays plus a JSON header; read with
+``allow_pickle=False``, never pickle), named by :func:`cache_key`, a SHA-256 of the scene as
+built (every rect's geometry, albedo, texture, emission and flags; the spaces, openings and
+ambient light), the options (the cache's own left out), ``CACHE_FORMAT`` and the source of
+sim/transport.py, sim/radiosity.py and sim/raycast.py (any change of the code that computes
+them misses by itself). The directory is ``options.cache_dir``, else
+``$PATHFINDER_CACHE/transport``, else ``~/.cache/pathfinder/transport``;
+``PATHFINDER_CACHE=off`` or ``cache = false`` switches it off. Entries are written to a
+temporary file and renamed (atomic; concurrent builders of one scene are harmless); an entry
+that cannot be read, is truncated, or carries another key is rebuilt with a warning, never
+trusted. A hit runs the same code as a build with those arrays handed in, so the radiance is
+bit-identical (tests/sim/test_transport_cache.py); the rest of the set-up (patches, layout,
+lights, upsampling) is rebuilt from the scene (~0.7 s for the default scene, 28 MB entry).
+The cache never evicts: delete the directory to reclaim the space.
+
 Fast and reference models. ``radiance(person, reference=True)`` evaluates the same physics
 without the precomputed shortcuts: the direct term at every relay sample (``relay_sample``
 m), visibility and the elements' maps by ray casting, the lights' visibility by rays. The

@@ -130,6 +130,9 @@ class SimSource:
         self._last_index: int | None = None
         self._started = False
         self._background = None
+        #: Wall seconds the last :meth:`read` waited for its step's telemetry (idle time, not
+        #: rendering: a caller that paces itself by the cost of a step leaves it out).
+        self.last_wait_s = 0.0
         if o.warm_up:
             self.warm_up()
 
@@ -206,7 +209,8 @@ class SimSource:
         if self._last_index is not None and index <= self._last_index:
             raise MissionsError(f"sim source: step {index} was asked after step "
                                 f"{self._last_index}: steps are read in increasing order")
-        deadline = time.monotonic() + timeout_s
+        began = time.monotonic()
+        deadline = began + timeout_s
         with self._cond:
             while self.latest_index() < index:
                 left = deadline - time.monotonic()
@@ -216,6 +220,7 @@ class SimSource:
                         f"(run clock) within {timeout_s:g} s; last pose at "
                         f"{self._poses.last_t:.3f} s, last IMU at {self._last_imu_t:.3f} s")
                 self._cond.wait(min(left, 0.05))
+        self.last_wait_s = time.monotonic() - began
         t = self.time_of(index)
         prev = self.time_of(index - 1) if self._last_index is None else \
             self.time_of(self._last_index)
@@ -244,14 +249,13 @@ class SimSource:
         the one ``SimRig.packet`` renders (tests/missions/test_sources_sim.py compares them
         pixel for pixel). Global shutter only (the caller falls back otherwise).
         """
-        from sim.render import RadianceAtlas, compose_radiance
+        from sim.render import compose_radiance
 
         rig = self.sim_rig
         t = rig.frame_time(index)
         T = rig.world_from_body(t)
         if self._background is None:
-            detail = rig.detail if rig.camera_options.texture_detail else None
-            self._background = RadianceAtlas(rig.scene.rects, rig.transport.background, detail)
+            self._background = rig.background_atlas(rig.camera_options.texture_detail)
         grey = []
         for side, mount in (("left", rig.rig.body_from_left), ("right", rig.rig.body_from_right)):
             vis = rig.renderer.visibility(rig.stereo_camera, T @ mount, None)

@@ -38,12 +38,15 @@ SMALL = {
 }
 DOOR_WALL_Y = 3.5
 INSTANCE = 61
+#: xdist may run this module's tests on two workers, each with its own vehicle: own ports.
+WORKER_INSTANCE = {"master": 61, "gw0": 61, "gw1": 81, "gw2": 91}
 
 
 @pytest.fixture(scope="module")
-def flying():
-    sitl = SitlVehicle(SitlOptions(speed=2.0, instance=INSTANCE)).start()
-    vehicle = connect_vehicle(api_url(INSTANCE), "pymavlink", timeout=15.0)
+def flying(worker_id):
+    instance = WORKER_INSTANCE.get(worker_id, INSTANCE)
+    sitl = SitlVehicle(SitlOptions(speed=2.0, instance=instance)).start()
+    vehicle = connect_vehicle(api_url(instance), "pymavlink", timeout=15.0)
     source = None
     try:
         vehicle.wait_ready(timeout=30.0)
@@ -139,6 +142,15 @@ def test_complete_steps_only_and_in_order(flying):
     assert source.time_of(k) <= source._poses.last_t + 1e-9
     step = source.read(k + 1, timeout_s=10.0)  # waits for the telemetry of the next step
     assert step.index == k + 1
+    # that wait is idle time, reported apart from the rendering (at 2x: one step is 25 ms)
+    assert 0.0 < source.last_wait_s < 1.0
+    ahead = source.latest_index() + 4
+    source.read(ahead, full=False, timeout_s=10.0)
+    assert source.last_wait_s > 0.05  # four steps ahead: three or more periods to wait
+    while source.latest_index() < ahead + 2:
+        threading.Event().wait(0.01)
+    source.read(ahead + 1, full=False)  # complete already: no wait
+    assert source.last_wait_s < 0.01
     with pytest.raises(MissionsError, match="increasing order"):
         source.read(k)
     with pytest.raises(MissionsError, match="no telemetry"):

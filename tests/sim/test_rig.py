@@ -306,3 +306,33 @@ def test_real_rig_packets_carry_imu_and_a_d435i_stereo_pair(small_world):
     np.testing.assert_allclose(truth.world_from_body[:3, 3], [2.0, 3.6, 1.4])
     # a level body at rest: the accelerometer reads +g on body z
     assert np.mean([s.accel[2] for s in packet.imu]) == pytest.approx(9.81, abs=0.1)
+
+
+def test_frames_read_the_transports_textures_of_the_rects_in_view_only(small_world):
+    from sim.render import RadianceAtlas, compose_radiance
+
+    rig, real = small_world
+    rig.person = Standing(real, [2.0, 4.7])
+    t = 0.0
+    view = rig.view(t)
+    seen = rig.visible_rects(view.visibility)
+    person = rig.person.pose(t)
+    full = rig.transport.radiance_flat(person, relay=rig.relay_names(view.visibility))
+    part = rig.transport.radiance_flat(person, relay=rig.relay_names(view.visibility),
+                                       rects=seen)
+    for k in range(len(rig.scene.rects)):
+        sl = slice(int(rig.transport.texel_offset[k]), int(rig.transport.texel_offset[k + 1]))
+        want = full[sl] if k in seen else rig.transport.background_flat[sl]
+        np.testing.assert_array_equal(part[sl], want)
+    assert not np.array_equal(part, full)  # rects out of view: the person's effect skipped
+    # the frame's pixels are those of every texture composed rect by rect
+    textures = rig.transport.radiance(person, relay=rig.relay_names(view.visibility))
+    ref = compose_radiance(view.visibility, RadianceAtlas(rig.scene.rects, textures,
+                                                          dict(rig.detail)),
+                           None, rig.scene.ambient)
+    np.testing.assert_array_equal(view.radiance, ref)
+    grey = compose_radiance(view.visibility, RadianceAtlas(rig.scene.rects, textures,
+                                                           dict(rig.detail)),
+                            None, rig.scene.ambient, grey=True)
+    np.testing.assert_allclose(grey[..., 0], ref @ np.array([0.2126, 0.7152, 0.0722]),
+                               rtol=1e-5, atol=1e-6)
