@@ -170,6 +170,8 @@ class SensorModel:
         self.falloff = (cos_theta ** o.vignetting_exponent).astype(np.float32)[..., None]
         self.exposure_s = float(o.exposure_s)
         self._metered = False
+        #: The Gaussian draws of one frame, refilled in place per capture (no allocation).
+        self._normals = np.empty((camera.height, camera.width, channels), np.float32)
         # Linear [0, 1] -> stored 8-bit code, through a 16-bit table (encoding is per pixel the
         # costliest step otherwise: a power per value).
         codes = encode(np.linspace(0.0, 1.0, _LUT_SIZE), o.encoding, o.gamma)
@@ -217,7 +219,7 @@ class SensorModel:
         if o.shot_noise == "gaussian":
             # Shot (variance = mean) and read noise are independent Gaussians: one draw.
             rad = self._check(radiance)
-            normals = rng.standard_normal(rad.shape, dtype=np.float32)
+            normals = rng.standard_normal(dtype=np.float32, out=self._normals)
             out = np.empty(rad.shape, dtype=np.uint8)
             _capture_kernel(rad, self.falloff, self.electrons_per_radiance_s * self.exposure_s,
                             o.dark_current_e_s * self.exposure_s, self.read_sigma ** 2,
