@@ -203,10 +203,12 @@ class TransportOptions(Options):
     overlap_map: int = pydantic.Field(6, ge=2, le=32)
     overlap_pixel: float = pydantic.Field(0.03, gt=0.002, le=0.2)
     #: Keep the person-independent precomputation in a persistent cache (see "Cache" in the
-    #: module docstring); False: always build.
-    cache: bool = True
-    #: Cache directory; None: ``$PATHFINDER_CACHE`` or ``~/.cache/pathfinder/transport``.
-    cache_dir: str | None = None
+    #: module docstring); False: always build. Where it lives changes no result, so neither
+    #: field is dumped (scenario digests, e.g. a data set's, stay as they were).
+    cache: bool = pydantic.Field(True, exclude=True)
+    #: Cache directory; None: ``$PATHFINDER_CACHE/transport`` or
+    #: ``~/.cache/pathfinder/transport``.
+    cache_dir: str | None = pydantic.Field(None, exclude=True)
 
 
 @dataclass(frozen=True)

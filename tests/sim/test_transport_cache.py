@@ -102,6 +102,9 @@ def test_the_cache_switches_off_and_follows_the_environment(monkeypatch, tmp_pat
     monkeypatch.delenv("PATHFINDER_CACHE")
     assert cache_directory(TransportOptions()).parts[-3:] == (".cache", "pathfinder",
                                                               "transport")
+    # where the cache lives changes no result: not in the options' dump (scenario digests)
+    assert TransportOptions(cache=False, cache_dir="/x").model_dump() == \
+        TransportOptions().model_dump()
 
 
 def test_an_unwritable_directory_only_warns(scene, tmp_path, caplog):
