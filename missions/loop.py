@@ -296,7 +296,10 @@ class ClosedLoop:
         step = src.read(k, self.pipeline.is_estimation_time(src.time_of(k)), o.read_timeout_s)
         true_pose = step.truth.world_from_body if step.truth is not None else None
         out = self.pipeline.step(step.packet, true_pose)
-        cost = time.monotonic() - started
+        # The work of the step, not the time the read waited for the step's telemetry (a
+        # source that is ahead of the vehicle waits; counted as cost, it made the loop think
+        # it could afford only every 10th frame: 179 of 378 ms per step in the default fly).
+        cost = time.monotonic() - started - float(getattr(src, "last_wait_s", 0.0) or 0.0)
         self._busy_s += cost
         self._cost[out.estimation].append(cost)
         self._cpu[out.estimation].append(time.process_time() - cpu0)
