@@ -35,6 +35,7 @@ from perception.nlos.checkpoint import save_checkpoint
 from perception.nlos.model import NlosPatchNet
 from perception.nlos.normalise import Normalisation
 from perception.nlos.options import preset
+from tests.flight.conftest import free_instance
 
 ROOT = Path(__file__).resolve().parents[2]
 #: A mission without a geofence (a real flight must have one).
@@ -326,8 +327,8 @@ def test_the_default_mission_tracks_the_person_better_than_the_room_centre(capsy
     # plots (checked by the short flight's test)
     config = tmp_path / "no_plots.toml"
     config.write_text("[report]\nplots = false\n")
-    rc = main(["fly", "--json", "--speed", "4", "--instance", "66", "--planner", "fixed",
-               "--config", str(config), "--out", str(tmp_path / "out")])
+    rc = main(["fly", "--json", "--speed", "4", "--instance", str(free_instance()),
+               "--planner", "fixed", "--config", str(config), "--out", str(tmp_path / "out")])
     assert rc == 0
     s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert s["run"]["nlos_network"] == "loaded" and s["scored_steps"] >= 10
