@@ -22,14 +22,18 @@ from pathlib import Path
 
 import pydantic
 
-from perception.config import Options
-
 #: PX4 SITL's default home (Zurich), as the shared defaults fix it.
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)
 LOOPBACK = "127.0.0.1"
 
 
-class SitlOptions(Options):
+class _Options(pydantic.BaseModel):
+    # flight/ imports nothing of perception/ (the house plan), so not perception.config.Options:
+    # the same rules, unknown fields are errors and values immutable.
+    model_config = pydantic.ConfigDict(extra="forbid", frozen=True)
+
+
+class SitlOptions(_Options):
     """How the built-in vehicle runs (``pathfinder sitl`` flags or a TOML/YAML file)."""
 
     speed: float = pydantic.Field(1.0, gt=0.0, le=1000.0,
