@@ -116,6 +116,25 @@ def test_random_trajectory_looks_at_relay_walls_in_sight_hidden_ones_included(sc
     assert hidden >= 2  # ... now and then one of the hidden room's, through the opening
 
 
+def test_more_gaze_candidates_look_through_the_opening_more_often(scene):
+    from sim.raycast import RectSet
+
+    rs = RectSet.from_rects(scene.rects)
+
+    def hidden_looks(**kw):
+        n = 0
+        for seed in range(4):
+            s = _traj(scene, seed, hidden_relay_weight=100.0, **kw).states(np.linspace(0, 20, 10))
+            h = rs.closest_hit(s.position, s.rotation[:, :, 0])
+            n += sum(scene.rects[k].region == "hidden" for k in h.index)
+        return n
+
+    # One candidate, nearly always a hidden wall's point, is mostly out of sight (the body
+    # then looks at it through the wall between); many give one in sight more often
+    # (measured: 7, 23 and 34 of the 40 control points for 1, 12 and 96 candidates).
+    assert hidden_looks(gaze_candidates=96) >= hidden_looks(gaze_candidates=1) + 10
+
+
 def test_yaw_spin_turns_once_per_second_in_place(scene):
     tr = _traj(scene, pattern="yaw_spin", duration=10.0)
     s = tr.states(np.linspace(0, 10, 2001))
