@@ -43,6 +43,11 @@ tracer's own noise allows; see ``MEASURED`` below for the rest):
       same, relay-wall pixels    16384  0.955 (0.992)   0.981       1.05        -0.233 % / -0.238 %
       perturbation_patch_size=0.5       0.931 (0.995)   0.968       0.98        -0.295 % / -0.291 %
 
+With perturbation_patch_size = 0.5, the default since 2026-12-15 (same cached path-traced
+images; `--transport perturbation_patch_size=0.5`): corridor mid-room 0.960 / norm ratio 0.95,
+behind the doorway 0.981 / 1.04; default mid-room 0.974 / 1.01, behind the doorway 0.931 /
+0.98 (relay pixels 0.959 / 1.03): every case within the issue's targets.
+
 The corridor is sim/reference.py's corridor_and_room (the camera on the hall's
 south wall, which sees the room through the doorway); the default scene is the working
 tree's default scenario of 2026-12-14 23:06 (opening at the door wall's east end, the camera

@@ -184,9 +184,13 @@ class TransportOptions(Options):
     #: Static radiosity solver and its iteration cap (Jacobi only).
     radiosity: Literal["direct", "jacobi"] = "direct"
     radiosity_iterations: int = pydantic.Field(500, ge=1)
-    #: Patch size of the person's perturbation of the room's radiosity (coarser: it is smooth
-    #: and its operators are read every frame).
-    perturbation_patch_size: float = pydantic.Field(1.0, gt=0, le=10)
+    #: Patch size of the person's perturbation of the room's radiosity (coarser than the
+    #: static solve: it is smooth and its operators are read every frame). 0.5 m: at 1 m the
+    #: non-relay pixels beside an opening (its jamb, the floor before it) missed the path
+    #: tracer (correlation 0.887 in the default scene, person behind the doorway; 0.931 at
+    #: 0.5 m, scripts/check_pathtracer.py), for 7 ms more per 256 x 256 frame (bench sim:
+    #: 45 -> 34 fps on this machine).
+    perturbation_patch_size: float = pydantic.Field(0.5, gt=0, le=10)
     #: Indirect bounces of the person's perturbation; None: all (exact resolvent).
     perturbation_bounces: int | None = pydantic.Field(None, ge=0, le=64)
     #: Longest element a body capsule is cut into.
