@@ -59,12 +59,14 @@ def atomic_write_text(path: Path, text: str) -> None:
         raise
 
 
-def save_checkpoint(path: str | Path, net: torch.nn.Module, config: dict[str, Any]) -> Path:
-    """Save ``net``'s weights and ``config`` atomically to ``path`` (a .safetensors file)."""
+def save_checkpoint(path: str | Path, net: torch.nn.Module, config: dict[str, Any],
+                    fmt: str = FORMAT, version: int = VERSION) -> Path:
+    """Save ``net``'s weights and ``config`` atomically to ``path`` (a .safetensors file),
+    marked as ``fmt`` version ``version`` (the NLOS format unless a caller has its own)."""
     path = Path(path)
     module = net.module if hasattr(net, "module") else net  # unwrap DDP
     tensors = {k: v.detach().cpu().contiguous().clone() for k, v in module.state_dict().items()}
-    meta = {"format": FORMAT, "version": str(VERSION), "config": json.dumps(config),
+    meta = {"format": fmt, "version": str(version), "config": json.dumps(config),
             "sha256": tensors_digest(tensors)}
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -81,8 +83,10 @@ def save_checkpoint(path: str | Path, net: torch.nn.Module, config: dict[str, An
     return path
 
 
-def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """Read and verify a checkpoint: its tensors and its config."""
+def read_checkpoint(path: str | Path, fmt: str = FORMAT, version: int = VERSION,
+                    kind: str = "NLOS") -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Read and verify a checkpoint of format ``fmt`` (errors call it a ``kind``
+    checkpoint): its tensors and its config."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
@@ -92,12 +96,12 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str
             tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 - not a dict
     except (SafetensorError, OSError, ValueError, RuntimeError) as err:
         raise CheckpointError(f"{path}: not a readable safetensors checkpoint ({err})") from None
-    if meta.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not a PathFinder NLOS checkpoint "
-                              f"(format {meta.get('format')!r}, expected {FORMAT!r})")
-    if meta.get("version") != str(VERSION):
-        raise CheckpointError(f"{path}: checkpoint version {meta.get('version')!r} is not "
-                              f"supported (expected {VERSION})")
+    if meta.get("format") != fmt:
+        raise CheckpointError(f"{path}: not a PathFinder {kind} checkpoint "
+                              f"(format {meta.get('format')!r}, expected {fmt!r})")
+    if meta.get("version") != str(version):
+        raise CheckpointError(f"{path}: {kind} checkpoint version {meta.get('version')!r} is "
+                              f"not supported (expected {version})")
     if tensors_digest(tensors) != meta.get("sha256"):
         raise CheckpointError(f"{path}: checksum mismatch: the weights are corrupted")
     try:
