@@ -72,6 +72,7 @@ import pydantic
 
 from missions.errors import MissionsError
 from perception.config import Options
+from perception.files import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 
@@ -491,21 +492,6 @@ def render_group(options: dict[str, Any], indices: list[int]) -> list[tuple[dict
     return [episode_bytes(opts, i, base) for i in indices]
 
 
-def write_bytes_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def groups_of(opts: GenerateOptions, indices: Iterable[int]) -> list[list[int]]:
     """Pending episode indices bunched by scene group, in index order."""
     out: dict[int, list[int]] = {}
@@ -671,7 +657,7 @@ def generate(opts: GenerateOptions, episodes: int, out: str | Path, *, workers: 
             for entry, data in results:
                 meta = entry.pop("meta", {})
                 path = writer.path_of(int(entry["index"]))
-                write_bytes_atomic(path, data)
+                atomic_write_bytes(path, data)
                 if sha256_file(path) != entry["sha256"]:
                     raise DatasetGenerationError(f"{path}: the written file does not match the "
                                                  "worker's checksum")

@@ -32,8 +32,6 @@ import html
 import io
 import json
 import math
-import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +45,7 @@ from missions.recording import PALETTE, jsonable
 from missions.recording_api import RunInfo
 from missions.sources.base import SourceStep, SourceTruth
 from perception.config import Options
+from perception.files import atomic_write_bytes
 from perception.pipeline import PipelineStep
 from perception.types import PoseEstimate
 
@@ -291,21 +290,6 @@ def report_data_from_recording(path: str | Path, summary: dict[str, Any] | None 
 
 
 # ============================================================================ writing
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_report(out_dir: str | Path, data: ReportData, options: ReportOptions | None = None
                  ) -> dict[str, str]:
     """Write report.json, the plots and the HTML page; returns {what: file name} (also
@@ -318,16 +302,21 @@ def write_report(out_dir: str | Path, data: ReportData, options: ReportOptions |
     if o.plots:
         pngs = render_plots(data, o.dpi)
         for name, png in pngs.items():
-            _atomic_bytes(out / f"{name}.png", png)
+            atomic_write_bytes(out / f"{name}.png", png, 0o644)
             files[name] = f"{name}.png"
     if o.html:
         files["html"] = REPORT_HTML
     data.summary["outputs"] = dict(files)
     if o.html:
-        _atomic_bytes(out / REPORT_HTML, render_html(data, pngs).encode("utf-8"))
-    _atomic_bytes(out / REPORT_JSON, json.dumps(jsonable(data.summary), indent=1)
-                  .encode("utf-8"))
+        atomic_write_bytes(out / REPORT_HTML, render_html(data, pngs).encode("utf-8"), 0o644)
+    write_report_json(out, data.summary)
     return files
+
+
+def write_report_json(out_dir: Path, summary: dict) -> None:
+    """``report.json``: the run's summary, atomically."""
+    atomic_write_bytes(out_dir / REPORT_JSON, json.dumps(jsonable(summary), indent=1)
+                       .encode("utf-8"), 0o644)
 
 
 # ============================================================================ plots

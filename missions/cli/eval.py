@@ -95,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     """``pathfinder eval``."""
     from missions.evaluate import plots, table
     from missions.evaluate.runner import evaluate
-    from perception.nlos.checkpoint import atomic_write_text
+    from perception.files import atomic_write_text
 
     doc, trajectories = evaluate(options_from(args))
     text = json.dumps(doc, indent=1, allow_nan=False)

@@ -214,11 +214,9 @@ def replay(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
         summary["replay"] = {"file": str(args.file), "steps": source.steps,
                              "recorded_planner": recorded.get("planner")}
         # report.json again: the loop's summary has the replay's keys only now
-        from missions.recording import jsonable
-        from missions.report import REPORT_JSON, _atomic_bytes
+        from missions.report import write_report_json
 
-        _atomic_bytes(out_dir / REPORT_JSON, json.dumps(jsonable(summary), indent=1)
-                      .encode("utf-8"))
+        write_report_json(out_dir, summary)
         return summary
     finally:
         source.close()
@@ -226,14 +224,12 @@ def replay(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     """``pathfinder replay``."""
-    from missions.cli.fly import JSON_KEYS
+    from missions.cli.fly import json_figures
 
     status = None if (args.quiet or args.json) else sys.stderr
     summary = replay(args, status)
     if args.json:
-        out = {k: summary.get(k) for k in JSON_KEYS}
-        out.update({k: v for k, v in summary.items() if k not in ("series", "events", "pilot")})
-        print(json.dumps(out))
+        print(json.dumps(json_figures(summary)))
     else:
         print(f"pathfinder replay: {summary['estimation_steps']} estimation steps over "
               f"{summary['duration_s']:.1f} s: RMSE {summary['rmse_x_mm']} mm (room centre "

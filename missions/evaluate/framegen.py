@@ -121,7 +121,8 @@ def generate_with_frames(opts: Any, episodes: int, out: str | Path, size: tuple[
                          on_episode: Callable[[dict[str, Any]], None] | None = None
                          ) -> dict[str, Any]:
     """Write (or resume) episodes ``0 .. episodes-1`` with frames into ``out``."""
-    from missions.dataset import groups_of, load_base_scenario, manifest_config, write_bytes_atomic
+    from missions.dataset import groups_of, load_base_scenario, manifest_config
+    from perception.files import atomic_write_bytes
     from perception.nlos.data import DatasetError, DatasetWriter, sha256_file
 
     if episodes < 1:
@@ -163,7 +164,7 @@ def generate_with_frames(opts: Any, episodes: int, out: str | Path, size: tuple[
         with writer:
             for entry, data in results:
                 path = writer.path_of(int(entry["index"]))
-                write_bytes_atomic(path, data)
+                atomic_write_bytes(path, data)
                 if sha256_file(path) != entry["sha256"]:
                     raise FrameDataError(f"{path}: the written file does not match its checksum")
                 writer.add(entry)

@@ -33,7 +33,7 @@ from perception.baselines.frames import (
 from perception.baselines.infer import predict_normalised
 from perception.baselines.options import BaselineNetOptions, BaselineTrainOptions
 from perception.errors import ConfigError, PerceptionError
-from perception.nlos.checkpoint import atomic_write_text
+from perception.files import atomic_write_text
 from perception.nlos.data import code_version, read_manifest, split_episodes
 
 

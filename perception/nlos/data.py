@@ -79,7 +79,7 @@ import torch
 from numpy.typing import NDArray
 
 from perception.errors import InputError, PerceptionError
-from perception.nlos.checkpoint import atomic_write_text
+from perception.files import atomic_write_text
 from perception.nlos.normalise import Normalisation
 from perception.nlos.options import NetOptions
 from perception.nlos.packing import PackedBatch, PlaneTokens, pack, patchify

@@ -37,7 +37,8 @@ import torch.distributed as dist
 
 from perception.config import Options
 from perception.errors import PerceptionError
-from perception.nlos.checkpoint import atomic_write_text, save_checkpoint
+from perception.files import atomic_write_text
+from perception.nlos.checkpoint import save_checkpoint
 from perception.nlos.data import (
     NlosStepDataset,
     TrainBatch,
