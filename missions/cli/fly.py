@@ -317,14 +317,20 @@ def fly(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
             source.close()
 
 
+def json_figures(summary: dict[str, Any]) -> dict[str, Any]:
+    """What ``--json`` prints: the issue's keys first, then the summary without its series,
+    events and pilot log (``fly`` and ``replay`` alike)."""
+    out = {k: summary.get(k) for k in JSON_KEYS}
+    out.update({k: v for k, v in summary.items() if k not in ("series", "events", "pilot")})
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     """``pathfinder fly``."""
     status = None if (args.quiet or args.json) else sys.stderr
     summary = fly(args, status)
     if args.json:
-        out = {k: summary.get(k) for k in JSON_KEYS}
-        out.update({k: v for k, v in summary.items() if k not in ("series", "events", "pilot")})
-        print(json.dumps(out))
+        print(json.dumps(json_figures(summary)))
     else:
         def num(key: str, fmt: str) -> str:
             v = summary.get(key)

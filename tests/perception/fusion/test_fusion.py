@@ -4,8 +4,7 @@ import numpy as np
 import pytest
 
 from perception.errors import InputError
-from perception.fusion import FusionOptions, PersonFuser
-from perception.fusion import combine
+from perception.fusion import FusionOptions, PersonFuser, combine
 from perception.fusion.world import reflect_across_plane, to_world
 from perception.geometry import se3
 from perception.types import PlaneEstimate
