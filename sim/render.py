@@ -13,6 +13,14 @@ the transport's textures are read in place from its one flat texel array
 (:class:`TextureLayout`), the static fine-albedo detail from one array packed once
 (:class:`DetailTextures`). Plane masks come for free (``plane_id`` of the rect).
 
+Anti-aliasing: a real pixel integrates the wall over its footprint, a point sample does not.
+Textured rects are therefore drawn as the transport's smooth ``albedo x irradiance / pi``
+(its texels divided by their mean texture) times the fine texture taken from a mip pyramid
+at the pixel's footprint (GL's trilinear rule, the footprint from the neighbouring pixels'
+wall coordinates). Measured on a relay wall seen through the default scene's doorway (6-9 m,
+obliquely): point sampling changed a 25 cm patch's brightness by 6.1 % RMS between
+consecutive 0.5 s steps, filtering by 1.7 % (untextured walls: 1.3 %, mostly the person).
+
 Conventions: cameras are OpenCV optical frames (x right, y down, z forward) with pixel centres
 at integer coordinates; pyrender's OpenGL camera (x right, y up, z back, pixel centres at half
 integers) is converted in exactly one place, :func:`opengl_from_opencv_pose` and
@@ -29,11 +37,13 @@ from __future__ import annotations
 
 import contextlib
 import importlib
+import math
 import os
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, Self
 
+import cv2
 import numba as nb
 import numpy as np
 import pydantic
@@ -86,14 +96,19 @@ def _geometry_kernel(ids, table, plane_table, fx, fy, cx, cy, person_id, gl_dept
 
 
 @nb.njit(cache=True, nogil=True)
-def _compose_kernel(ids, a, b, tex, off, const, dtex, doff, dconst, has_detail, n_rects,
-                    person, background, grey, lum, out):  # pragma: no cover - compiled
-    """One pass over the pixels: rect pixels gather their texel bilinearly (times their
-    detail texture's, where ``has_detail``), person pixels show ``person``, the rest
-    ``background``; ``grey`` writes the luminance ``lum . rgb`` into ``out[:, 0]``. Returns
-    the number of person pixels (the caller checks it had a person radiance for them)."""
+def _compose_kernel(ids, a, b, width, tex, off, const, dtex, doff, dconst, levels, wtex, woff,
+                    wshape, n_rects, person, background, grey, lum, out
+                    ):  # pragma: no cover - compiled
+    """One pass over the pixels: rect pixels gather their texel bilinearly, person pixels
+    show ``person``, the rest ``background``; ``grey`` writes the luminance ``lum . rgb`` into
+    ``out[:, 0]``. Rects with detail (``levels[k] > 0``) gather their transport texels times
+    the inverse texel-mean texture ``wtex`` (when its grid ``wshape[k]`` is the texture's:
+    a smooth ``albedo x irradiance / pi``), times their detail texture, trilinearly from its
+    pyramid at the pixel's footprint. Returns the number of person pixels (the caller checks
+    it had a person radiance for them)."""
     seen = 0
-    for p in range(ids.size):
+    n = ids.size
+    for p in range(n):
         k = ids[p]
         if k < 0:
             v0, v1, v2 = background[0], background[1], background[2]
@@ -101,9 +116,24 @@ def _compose_kernel(ids, a, b, tex, off, const, dtex, doff, dconst, has_detail, 
             seen += 1
             v0, v1, v2 = person[0], person[1], person[2]
         else:
-            v0, v1, v2 = _bilinear_at(a[p], b[p], tex, off[k], const, k)
-            if has_detail[k]:
-                d0, d1, d2 = _bilinear_at(a[p], b[p], dtex, doff[k], dconst, k)
+            nl = levels[k]
+            wb = -1
+            if nl > 0 and wshape[k, 0] == const[k, 4] + 1.0 and wshape[k, 1] == const[k, 5]:
+                wb = woff[k]
+            v0, v1, v2 = _bilinear_at(a[p], b[p], tex, off[k], const, k, wtex, wb)
+            if nl > 0:
+                lod = _footprint_lod(ids, a, b, width, p, k, dconst[k * doff.shape[1]])
+                lod = min(lod, nl - 1.0)
+                l0 = int(lod)
+                j = k * doff.shape[1] + l0
+                d0, d1, d2 = _bilinear_at(a[p], b[p], dtex, doff[k, l0], dconst, j, wtex, -1)
+                f = lod - l0
+                if f > 0.0:
+                    e0, e1, e2 = _bilinear_at(a[p], b[p], dtex, doff[k, l0 + 1], dconst,
+                                              j + 1, wtex, -1)
+                    d0 += (e0 - d0) * f
+                    d1 += (e1 - d1) * f
+                    d2 += (e2 - d2) * f
                 v0, v1, v2 = v0 * d0, v1 * d1, v2 * d2
         if grey:
             out[p, 0] = np.float32(v0) * lum[0] + np.float32(v1) * lum[1] \
@@ -114,10 +144,37 @@ def _compose_kernel(ids, a, b, tex, off, const, dtex, doff, dconst, has_detail, 
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _bilinear_at(a, b, tex, base, const, k):  # pragma: no cover - compiled
+def _footprint_lod(ids, a, b, width, p, k, c):  # pragma: no cover - compiled
+    """Pyramid level of pixel p's footprint on rect k (GL's rule: log2 of the longer of the
+    two pixel steps, in level-0 texels; ``c`` the level-0 lookup constants), from the wall
+    coordinates of the next pixel along the row and the column that sees the same rect
+    (the previous one at an edge); 0 where no neighbour sees it."""
+    n = ids.size
+    col = p % width
+    q = p + 1 if (col + 1 < width and ids[p + 1] == k) else (
+        p - 1 if (col > 0 and ids[p - 1] == k) else -1)
+    lx = 0.0
+    if q >= 0:
+        du = (a[q] - a[p]) * c[0]
+        dv = (b[q] - b[p]) * c[1]
+        lx = du * du + dv * dv
+    q = p + width if (p + width < n and ids[p + width] == k) else (
+        p - width if (p >= width and ids[p - width] == k) else -1)
+    ly = 0.0
+    if q >= 0:
+        du = (a[q] - a[p]) * c[0]
+        dv = (b[q] - b[p]) * c[1]
+        ly = du * du + dv * dv
+    rho2 = max(lx, ly)
+    return 0.5 * math.log2(rho2) if rho2 > 1.0 else 0.0
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _bilinear_at(a, b, tex, base, const, k, wt, wbase):  # pragma: no cover - compiled
     """Bilinear, edge-clamped texel of the texture starting at flat texel ``base``, with
     rect k's lookup constants (texels per metre along a, along b, height, last column,
-    last row, cols)."""
+    last row, cols); each texel times its weight in ``wt`` (same layout, from flat texel
+    ``wbase``) unless ``wbase < 0``."""
     x = min(max(a * const[k, 0] - 0.5, 0.0), const[k, 3])
     y = min(max((const[k, 2] - b) * const[k, 1] - 0.5, 0.0), const[k, 4])
     x0, y0 = int(x), int(y)
@@ -125,15 +182,20 @@ def _bilinear_at(a, b, tex, base, const, k):  # pragma: no cover - compiled
     dx = 1 if x0 < const[k, 3] else 0
     dy = cols if y0 < const[k, 4] else 0
     fx, fy = x - x0, y - y0
-    i00 = base + y0 * cols + x0
-    i10 = i00 + dy
-    t0 = tex[i00, 0] + (tex[i00 + dx, 0] - tex[i00, 0]) * fx
-    t1 = tex[i00, 1] + (tex[i00 + dx, 1] - tex[i00, 1]) * fx
-    t2 = tex[i00, 2] + (tex[i00 + dx, 2] - tex[i00, 2]) * fx
-    b0 = tex[i10, 0] + (tex[i10 + dx, 0] - tex[i10, 0]) * fx
-    b1 = tex[i10, 1] + (tex[i10 + dx, 1] - tex[i10, 1]) * fx
-    b2 = tex[i10, 2] + (tex[i10 + dx, 2] - tex[i10, 2]) * fx
-    return t0 + (b0 - t0) * fy, t1 + (b1 - t1) * fy, t2 + (b2 - t2) * fy
+    i00 = y0 * cols + x0
+    i01, i10, i11 = i00 + dx, i00 + dy, i00 + dy + dx
+    out0 = out1 = out2 = 0.0
+    for i, f in ((i00, (1.0 - fx) * (1.0 - fy)), (i01, fx * (1.0 - fy)),
+                 (i10, (1.0 - fx) * fy), (i11, fx * fy)):
+        if wbase >= 0:
+            out0 += f * tex[base + i, 0] * wt[wbase + i, 0]
+            out1 += f * tex[base + i, 1] * wt[wbase + i, 1]
+            out2 += f * tex[base + i, 2] * wt[wbase + i, 2]
+        else:
+            out0 += f * tex[base + i, 0]
+            out1 += f * tex[base + i, 1]
+            out2 += f * tex[base + i, 2]
+    return out0, out1, out2
 
 
 # ----------------------------------------------------------------------------- options
@@ -578,26 +640,72 @@ class DetailTextures(dict):
 
     _packed: tuple | None = None
 
-    def packed(self, n_rects: int) -> tuple[F32, NDArray[np.int64], F64, NDArray[np.bool_]]:
-        """(texels (D, 3), offset (R,), constants (R, 6), has detail (R,)) of all rects."""
+    def packed(self, n_rects: int) -> tuple:
+        """All rects' detail pyramids and weights packed (see :func:`_pack_detail`)."""
         if self._packed is None or len(self._packed[1]) != n_rects:
             self._packed = _pack_detail(self, n_rects)
         return self._packed
 
 
-def _pack_detail(detail: Mapping[int, tuple[F32, F64]], n_rects: int
-                 ) -> tuple[F32, NDArray[np.int64], F64, NDArray[np.bool_]]:
-    offset = np.zeros(n_rects, np.int64)
-    const = np.zeros((n_rects, 6))
-    has = np.zeros(n_rects, np.bool_)
+def _pack_detail(detail: Mapping[int, tuple], n_rects: int) -> tuple:
+    """All rects' detail pyramids and texel weights in flat arrays: (texels (D, 3), offset
+    (R, L) of each level, lookup constants (R * L, 6) of each level, levels (R,) -- 0 for
+    no detail --, weights (M, 3), weight offset (R,), weight grid (R, 2) rows and columns,
+    (0, 0) for none)."""
+    entries = {k: e for k, e in sorted(detail.items()) if len(e[0]) > 1}
+    pyramids = {k: detail_pyramid(e[0], e[1]) for k, e in entries.items()}
+    depth = max((len(p) for p in pyramids.values()), default=1)
+    offset = np.zeros((n_rects, depth), np.int64)
+    const = np.zeros((n_rects * depth, 6))
+    levels = np.zeros(n_rects, np.int64)
     parts, n = [np.ones((1, 3), np.float32)], 1
-    for k, (tex, c) in sorted(detail.items()):
-        if len(tex) <= 1:
-            continue
-        offset[k], const[k], has[k] = n, c, True
-        parts.append(np.asarray(tex, np.float32))
-        n += len(tex)
-    return np.concatenate(parts), offset, const, has
+    for k, pyramid in pyramids.items():
+        levels[k] = len(pyramid)
+        for lvl, (tex, c) in enumerate(pyramid):
+            offset[k, lvl], const[k * depth + lvl] = n, c
+            parts.append(tex)
+            n += len(tex)
+    woff = np.zeros(n_rects, np.int64)
+    wshape = np.zeros((n_rects, 2))
+    wparts, m = [np.ones((1, 3), np.float32)], 1
+    for k, e in entries.items():
+        if len(e) > 2 and e[2] is not None:
+            w = np.asarray(e[2], np.float32)
+            woff[k], wshape[k] = m, w.shape[:2]
+            wparts.append(w.reshape(-1, 3))
+            m += w.shape[0] * w.shape[1]
+    return (np.concatenate(parts), offset, const, levels, np.concatenate(wparts), woff,
+            wshape)
+
+
+#: Most levels of a detail pyramid (a 2048-texel side halves to one texel in 11).
+MAX_DETAIL_LEVELS = 12
+
+
+def detail_pyramid(tex: F32, const: F64) -> list[tuple[F32, F64]]:
+    """A flat detail texture's mip pyramid: level 0 as given, each next one its 2 x 2 area
+    mean (cv2 INTER_AREA, odd sides rounded up), down to one texel or
+    ``MAX_DETAIL_LEVELS``; each level as (flat texels, lookup constants).
+
+    Why: a camera pixel integrates the radiance over its footprint on the wall; a point
+    sample of a texture finer than the footprint aliases. At 6-9 m a 256-px camera's pixel
+    covers ~4 cm of wall, four 1 cm texels of a brick or poster texture: with point samples,
+    a 25 cm patch of wall changed by ~5 % from one viewpoint to the next, five times the
+    hidden person's signal. Sampling the level whose texels match the footprint (GL's
+    trilinear filtering) keeps the area mean.
+    """
+    cols = int(const[5])
+    rows = len(tex) // cols
+    width_m = cols / const[0]  # the rect's size along a
+    h = float(const[2])
+    img = np.asarray(tex, np.float32).reshape(rows, cols, 3)
+    out = [(np.ascontiguousarray(img).reshape(-1, 3), np.asarray(const, float))]
+    while (rows > 1 or cols > 1) and len(out) < MAX_DETAIL_LEVELS:
+        rows, cols = (rows + 1) // 2, (cols + 1) // 2
+        img = cv2.resize(img, (cols, rows), interpolation=cv2.INTER_AREA).reshape(rows, cols, 3)
+        c = np.array([cols / width_m, rows / h, h, cols - 1.0, rows - 1.0, cols])
+        out.append((np.ascontiguousarray(img, np.float32).reshape(-1, 3), c))
+    return out
 
 
 class RadianceAtlas:
@@ -647,7 +755,7 @@ class RadianceAtlas:
             tex = np.asarray(r.emission, dtype=np.float32).reshape(1, 1, 3)
         return _flat_texture(r, tex)
 
-    def detail_packed(self) -> tuple[F32, NDArray[np.int64], F64, NDArray[np.bool_]]:
+    def detail_packed(self) -> tuple:
         """The detail textures packed (see :class:`DetailTextures`)."""
         if isinstance(self.detail, DetailTextures):
             return self.detail.packed(self.n_rects)
@@ -668,27 +776,18 @@ def _flat_texture(rect: Rect, tex: NDArray) -> tuple[F32, F64]:
     return np.ascontiguousarray(tex).reshape(-1, 3), const
 
 
-def _bilinear(grid: NDArray, rect: Rect, a: NDArray, b: NDArray) -> NDArray:
-    """Bilinear, edge-clamped lookup of a (rows, cols, C) texel grid at wall coordinates."""
-    rows, cols = grid.shape[:2]
-    w, h = rect.size
-    x = np.clip(a * cols / w - 0.5, 0, cols - 1)
-    y = np.clip((h - b) * rows / h - 0.5, 0, rows - 1)
-    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
-    x1, y1 = np.minimum(x0 + 1, cols - 1), np.minimum(y0 + 1, rows - 1)
-    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
-    top = grid[y0, x0] * (1 - fx) + grid[y0, x1] * fx
-    return top * (1 - fy) + (grid[y1, x0] * (1 - fx) + grid[y1, x1] * fx) * fy
-
-
 def detail_textures(rects: list[Rect], grids: Mapping[str, Any]) -> DetailTextures:
-    """Per rect, the fine albedo texture's detail over the light transport's texel grid.
+    """Per rect, its fine albedo texture and the inverse of its mean over each of the light
+    transport's texels: ``k -> (texels, lookup constants, inverse means (rows, cols, 3))``.
 
-    The transport's radiance texels carry the mean albedo texture of each (few-cm) texel, so a
-    fine texture (posters, bricks, grain) would render blurred. The detail texture
-    ``D = texture / (texel means, bilinearly interpolated)`` at the texture's own resolution
-    restores it: rendered radiance = transport radiance x D. D has mean ~1 and is static, so the
-    NLOS difference image keeps its relative size. ``grids[name]`` needs ``rows``/``cols``.
+    The transport's radiance texels carry the mean albedo texture of each (few-cm) texel:
+    ``T = albedo x mean texture x H / pi``. The renderer divides that mean out again before
+    it interpolates (``T / mean`` is the smooth ``albedo x H / pi``) and multiplies by the
+    fine texture ``D`` (mean 1, static), filtered to the pixel's footprint
+    (:func:`detail_pyramid`): rendered radiance = ``(T / mean) x D``, exact at texel centres
+    for a uniform irradiance. Why not ``T x (D / mean)``: seen obliquely (a relay wall
+    through a doorway) one pixel spans several transport texels, and a point sample of ``T``'s
+    texture aliases just as a fine texture's would. ``grids[name]`` needs ``rows``/``cols``.
     """
     from sim.radiosity import texture_mean  # the transport's own texel averaging
 
@@ -702,13 +801,9 @@ def detail_textures(rects: list[Rect], grids: Mapping[str, Any]) -> DetailTextur
         tr, tc = tex.shape[:2]
         if tr <= grid.rows and tc <= grid.cols:
             continue  # nothing finer than the transport's grid
-        coarse = texture_mean(r, grid.rows, grid.cols)
-        a = (np.arange(tc) + 0.5) * r.size[0] / tc
-        b = r.size[1] - (np.arange(tr) + 0.5) * r.size[1] / tr
-        A, B = np.meshgrid(a, b)
-        smooth = _bilinear(coarse, r, A, B)
-        detail = tex / np.maximum(smooth, 1e-6)
-        out[k] = _flat_texture(r, detail)
+        mean = texture_mean(r, grid.rows, grid.cols)
+        flat, const = _flat_texture(r, tex)
+        out[k] = (flat, const, (1.0 / np.maximum(mean, 1e-6)).astype(np.float32))
     return out
 
 
@@ -728,13 +823,14 @@ def compose_radiance(vis: Visibility, atlas: RadianceAtlas, person_radiance: NDA
         counts = np.bincount(ids + 1, minlength=n + 2)
         visible = np.flatnonzero(counts[1:n + 1])
     tex, off, const = atlas.packed(visible)
-    dtex, doff, dconst, has = atlas.detail_packed()
+    dtex, doff, dconst, levels, wtex, woff, wshape = atlas.detail_packed()
     out = np.empty((ids.size, 1 if grey else 3), dtype=np.float32)
     bg = np.zeros(3, np.float32) if background is None else np.asarray(background, np.float32)
     pr = (np.zeros(3, np.float32) if person_radiance is None
           else np.asarray(person_radiance, np.float32))
-    seen = _compose_kernel(ids, vis.a.reshape(-1), vis.b.reshape(-1), tex, off, const, dtex,
-                           doff, dconst, has, n, pr, bg, grey, LUMINANCE, out)
+    seen = _compose_kernel(ids, vis.a.reshape(-1), vis.b.reshape(-1), vis.ids.shape[-1], tex,
+                           off, const, dtex, doff, dconst, levels, wtex, woff, wshape, n, pr, bg,
+                           grey, LUMINANCE, out)
     if seen and person_radiance is None:
         raise ValueError("the person is in view but no person radiance was given")
     return out.reshape(vis.ids.shape + out.shape[1:])

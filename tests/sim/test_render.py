@@ -308,3 +308,46 @@ def test_fine_texture_detail_restores_the_albedo_texture_over_coarse_texels():
     plain = compose_radiance(vis, RadianceAtlas([wall], {"w": coarse}), None)
     assert np.abs(plain[inner] - want[inner]).max() > 0.05 * want.max()
     assert detail[0][0].mean() == pytest.approx(1.0, abs=0.02)
+
+
+def test_texture_filtered_to_the_pixel_footprint_keeps_the_area_mean():
+    """A camera pixel integrates the wall over its footprint: at 8 texels of a fine random
+    texture per pixel (4 of the transport's), each pixel shows about the footprint's mean, as
+    GL's trilinear filtering would -- a point sample would show the texture's full contrast
+    (the aliasing that made a distant wall's brightness jump by ~5 % between viewpoints)."""
+    from dataclasses import dataclass as _dc
+
+    from sim.radiosity import texture_mean
+    from sim.render import Visibility, detail_textures
+
+    @_dc
+    class Grid:
+        rows: int
+        cols: int
+
+    rng = np.random.default_rng(1)
+    fine = (0.5 + rng.random((128, 256))).astype(np.float32)  # 1 cm texels on 2.56 x 1.28 m
+    wall = Rect("w", "wall", [0, 0, 0], [1, 0, 0], [0, 0, 1], (2.56, 1.28), [0.5, 0.5, 0.5],
+                texture=fine)
+    grid = Grid(64, 128)  # the transport's 2 cm texels
+    irradiance = 3.0
+    coarse = wall.albedo * texture_mean(wall, grid.rows, grid.cols) * irradiance / np.pi
+    detail = detail_textures([wall], {"w": grid})
+    step = 0.08  # pixel footprint: 8 fine texels
+    a = np.arange(0.32, 2.24, step)
+    b = np.arange(0.32, 0.96, step)
+    A, B = np.meshgrid(a, b)
+    vis = Visibility(np.zeros(A.shape, np.int32), np.ones(A.shape, np.float32),
+                     A.astype(np.float32), B.astype(np.float32), np.zeros(A.shape, np.int32))
+    img = compose_radiance(vis, RadianceAtlas([wall], {"w": coarse}, detail), None)[..., 0]
+    scale = wall.albedo[0] * irradiance / np.pi
+    # the footprint's mean: the 8 x 8 fine texels centred on each pixel's wall point
+    cols = np.round(A / 0.01).astype(int)
+    rows = np.round((1.28 - B) / 0.01).astype(int)
+    box = np.array([[fine[r - 4:r + 4, c - 4:c + 4].mean() for r, c in zip(rr, cc)]
+                    for rr, cc in zip(rows, cols)]) * scale
+    point = fine[rows, cols] * scale
+    filtered_err = np.sqrt(np.mean((img - box) ** 2))
+    point_err = np.sqrt(np.mean((point - box) ** 2))
+    assert filtered_err < 0.35 * point_err
+    assert abs(img.mean() / box.mean() - 1) < 0.01  # the filter keeps the mean
