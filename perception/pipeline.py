@@ -171,7 +171,8 @@ class PerceptionPipeline:
         img = np.full((n, n, 3), 0.2, np.float32)
         patch = PlanePatch(plane_id=-1, t=0.0, image=img, diff=np.zeros_like(img),
                            valid=np.ones((n, n), bool), world_from_plane=np.eye(4),
-                           size_m=(n * 0.03, n * 0.03), size_px=(n, n))
+                           size_m=(n * 0.03, n * 0.03), size_px=(n, n),
+                           relative=np.zeros_like(img))
         if self.estimator.usable(patch):
             self.estimator.estimate([patch] * self.planes_per_step)
 

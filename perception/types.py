@@ -105,7 +105,9 @@ class PlanePatch:
 
     ``image`` and ``diff`` are float32 (rows, cols, 3) linear intensities in [0, 1] (diff is
     this step minus the previous one, on the same wall pixels); ``valid`` marks pixels seen in
-    both. Row 0 is the top of the wall (v = size_m[1]), column 0 is u = 0.
+    both. Row 0 is the top of the wall (v = size_m[1]), column 0 is u = 0. ``relative`` (same
+    shape, optional) is ``image / background - 1`` against the wall's running background
+    (perception/planes/background.py), 0 where there is none yet.
     """
 
     plane_id: int
@@ -116,6 +118,7 @@ class PlanePatch:
     world_from_plane: F64
     size_m: tuple[float, float]
     size_px: tuple[int, int]
+    relative: F32 | None = None
 
 
 @dataclass(frozen=True)

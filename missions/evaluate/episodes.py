@@ -70,6 +70,7 @@ def read_planes(f: h5py.File) -> list[list[PlanePatch]]:
     tab = {k: g[k][:] for k in ("plane_id", "t", "world_from_plane", "size_m", "size_px",
                                 "shape", "valid_px")}
     image, diff, valid = g["image"], g["diff"], g["valid"]
+    relative = g.get("relative")
     out: list[list[PlanePatch]] = []
     for s in range(len(start)):
         rows = np.arange(start[s], start[s] + count[s])
@@ -84,7 +85,9 @@ def read_planes(f: h5py.File) -> list[list[PlanePatch]]:
                 valid=valid[r, :h, :w].astype(bool),
                 world_from_plane=tab["world_from_plane"][r].astype(np.float64),
                 size_m=(float(tab["size_m"][r][0]), float(tab["size_m"][r][1])),
-                size_px=(int(tab["size_px"][r][0]), int(tab["size_px"][r][1]))))
+                size_px=(int(tab["size_px"][r][0]), int(tab["size_px"][r][1])),
+                relative=(relative[r, :h, :w].astype(np.float32) if relative is not None
+                          else None)))
         out.append(step)
     return out
 

@@ -35,6 +35,8 @@ One episode file (all arrays chunked and gzip-compressed, images one chunk per p
     /planes/image, /planes/diff (P, H, W, C) float32 (or float16), zero-padded to the episode's
                                largest plane (H, W); the real image is [:rows, :cols]
     /planes/valid              (P, H, W) uint8
+    /planes/relative           (P, H, W, C) optional: image / wall background - 1
+                               (perception/planes/background.py), as image
 
 Padding to the episode's largest plane costs nothing on disk (zeros compress away) and keeps
 one chunk per plane, so a step reads exactly its planes' chunks.
@@ -82,7 +84,7 @@ from perception.errors import InputError, PerceptionError
 from perception.files import atomic_write_text
 from perception.nlos.normalise import Normalisation
 from perception.nlos.options import NetOptions
-from perception.nlos.packing import PackedBatch, PlaneTokens, pack, patchify
+from perception.nlos.packing import PackedBatch, PlaneTokens, mpp_image, pack, patchify_patch
 from perception.nlos.selection import plane_order
 from perception.types import PlanePatch
 
@@ -240,6 +242,12 @@ def write_episode_file(path: str | Path, episode: EpisodeRecord, *,
                                    chunks=(1, hmax, wmax, channels), **comp)
             val = g.create_dataset("valid", (n, hmax, wmax), dtype=np.uint8,
                                    chunks=(1, hmax, wmax), **comp)
+            # The relative change against each wall's background (optional: planes from a
+            # front-end without one store none).
+            has_rel = n > 0 and all(p.relative is not None for p in planes)
+            rel = (g.create_dataset("relative", (n, hmax, wmax, channels), dtype=dt,
+                                    chunks=(1, hmax, wmax, channels), **comp)
+                   if has_rel else None)
             for i, p in enumerate(planes):
                 r, c = p.image.shape[:2]
                 buf = np.zeros((hmax, wmax, channels), dt)
@@ -247,6 +255,9 @@ def write_episode_file(path: str | Path, episode: EpisodeRecord, *,
                 img[i] = buf
                 buf[:r, :c] = p.diff
                 dif[i] = buf
+                if rel is not None:
+                    buf[:r, :c] = p.relative
+                    rel[i] = buf
                 vb = np.zeros((hmax, wmax), np.uint8)
                 vb[:r, :c] = p.valid
                 val[i] = vb
@@ -602,6 +613,7 @@ class NlosStepDataset(torch.utils.data.Dataset):
         episode, _, rows = self.items[i]
         g = self._file(episode)["planes"]
         image, diff, valid = g["image"], g["diff"], g["valid"]
+        relative = g.get("relative")
         tab = self._tables[episode]
         out = []
         for r in rows:
@@ -613,7 +625,9 @@ class NlosStepDataset(torch.utils.data.Dataset):
                 valid=valid[r, :h, :w].astype(bool),
                 world_from_plane=tab["world_from_plane"][r],
                 size_m=tuple(float(x) for x in tab["size_m"][r]),
-                size_px=tuple(int(x) for x in tab["size_px"][r])))
+                size_px=tuple(int(x) for x in tab["size_px"][r]),
+                relative=(relative[r, :h, :w].astype(np.float32) if relative is not None
+                          else None)))
         return out
 
     def __getitem__(self, i: int) -> StepSample:
@@ -621,7 +635,7 @@ class NlosStepDataset(torch.utils.data.Dataset):
         planes, keep = [], []
         for j, p in enumerate(self.read_planes(i)):
             try:
-                planes.append(patchify(p.image, p.diff, p.valid, p.size_m, self.net, p.plane_id))
+                planes.append(patchify_patch(p, self.net))
             except InputError:
                 continue  # e.g. valid pixels too scattered for any patch: skip the plane
             keep.append(j)
@@ -680,13 +694,14 @@ def normalisation_from(ds: NlosStepDataset, relative_to_center: bool = False) ->
 
 def input_statistics(ds: NlosStepDataset, max_items: int = 64, seed: int = 0
                      ) -> dict[str, NDArray[np.float32]]:
-    """Per-channel mean and std of the raw and difference images over valid pixels."""
+    """Per-channel mean and std of MPP-T's input (``raw``: the image or its relative change,
+    per ``net.mpp_input``) and of the difference images, over valid pixels."""
     rng = np.random.default_rng(seed)
     picks = rng.choice(len(ds), size=min(max_items, len(ds)), replace=False)
     acc = {k: [] for k in ("raw", "diff")}
     for i in picks:
         for p in ds.read_planes(int(i)):
-            acc["raw"].append(p.image[p.valid])
+            acc["raw"].append(mpp_image(p, ds.net)[p.valid])
             acc["diff"].append(p.diff[p.valid])
     out = {}
     for k, v in acc.items():

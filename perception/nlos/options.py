@@ -46,6 +46,11 @@ class NetOptions(Options):
     #: the hidden space's centre in the plane's frame; the network then also reads that centre,
     #: see ``perception.nlos.normalise``; our deviation, for a learnable prior).
     target: Literal["plane", "center_offset"] = "plane"
+    #: What MPP-T reads: ``raw`` (the paper: the masked rectified plane) or ``relative``
+    #: (the plane's change against the wall's running background, image / background - 1,
+    #: perception/planes/background.py; our deviation: it divides the unseen room's texture and
+    #: lighting out, which a raw plane leaves ~100 times above the person's signal).
+    mpp_input: Literal["raw", "relative"] = "raw"
 
     @pydantic.model_validator(mode="after")
     def _check(self) -> NetOptions:

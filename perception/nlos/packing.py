@@ -133,9 +133,22 @@ def patchify(
                        np.ascontiguousarray(dif, np.float32), grid, metric, int(plane_id))
 
 
+def mpp_image(patch, opts: NetOptions) -> NDArray[np.floating]:
+    """What MPP-T reads of a ``PlanePatch``: its raw image or its relative change
+    (``opts.mpp_input``)."""
+    if opts.mpp_input == "raw":
+        return patch.image
+    if patch.relative is None:
+        raise InputError(f"plane {patch.plane_id}: field 'relative' is missing; this model "
+                         "reads each wall's change against its running background (a "
+                         "perception.planes front-end, or a data set generated with one)")
+    return patch.relative
+
+
 def patchify_patch(patch, opts: NetOptions) -> PlaneTokens:
-    """Patchify a ``perception.types.PlanePatch``."""
-    return patchify(patch.image, patch.diff, patch.valid, patch.size_m, opts, patch.plane_id)
+    """Patchify a ``perception.types.PlanePatch`` (MPP-T's input per ``opts.mpp_input``)."""
+    return patchify(mpp_image(patch, opts), patch.diff, patch.valid, patch.size_m, opts,
+                    patch.plane_id)
 
 
 @dataclass

@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 
 from perception.camera import StereoRig
 from perception.errors import InputError
+from perception.planes.background import WallBackgrounds
 from perception.planes.base import DetectedPlane, PlaneDetector
 from perception.planes.detect import DepthPlaneDetector, color_camera
 from perception.planes.difference import decode_lut, difference, place, to_linear
@@ -108,6 +109,7 @@ class PlanesFrontend:
             gain = np.linalg.norm(self.color.rays(), axis=-1) ** options.vignetting_exponent
             self._flat = np.repeat((gain / gain.max()).astype(np.float32)[..., None], 3, -1)
         self._prev: dict[int, _Previous] = {}
+        self.backgrounds = WallBackgrounds(options.background)
         self._last_t: float | None = None
         self._step = -1
 
@@ -176,16 +178,18 @@ class PlanesFrontend:
             frame = world_from_plane(track, grid)
             H = self.rectifier.homography(track, grid, world_from_color)
             planes.append(TrackedPlane(a.plane_id, a.detection, a.how, frame, H, grid))
-            patch = self._patch(a.plane_id, t, step, image, valid, grid, frame)
+            relative = self.backgrounds.relative(a.plane_id, t, image, valid, grid)
+            patch = self._patch(a.plane_id, t, step, image, valid, grid, frame, relative)
             if patch is not None:
                 patches.append(patch)
         # Rectified history is kept only for walls seen now; others restart when seen again.
         seen = {p.plane_id for p in planes} if healthy else set()
         self._prev = {k: v for k, v in self._prev.items() if k in seen}
+        self.backgrounds.prune(t)
         return PlanesResult(t, tuple(planes), tuple(patches), tuple(flags))
 
     def _patch(self, pid: int, t: float, step: int, image: F32, valid: NDArray[np.bool_],
-               grid: WallGrid, frame: F64) -> PlanePatch | None:
+               grid: WallGrid, frame: F64, relative: F32) -> PlanePatch | None:
         """The patch of one wall (None on its first step or after a gap) and the history."""
         prev = self._prev.get(pid)
         self._prev[pid] = _Previous(image, valid, grid, step)
@@ -199,4 +203,4 @@ class PlanesFrontend:
         rows, cols = grid.shape
         return PlanePatch(plane_id=pid, t=t, image=image, diff=diff, valid=both,
                           world_from_plane=frame, size_m=(cols * grid.res, rows * grid.res),
-                          size_px=(cols, rows))
+                          size_px=(cols, rows), relative=relative)

@@ -185,12 +185,27 @@ class RectifyOptions(Options):
     erode_px: int = Field(1, ge=0)
 
 
+class BackgroundOptions(Options):
+    """The running background of each wall (``relative`` of the patches)."""
+
+    #: Time constant (s) of the exponential forgetting: long enough that the person has
+    #: walked about the room (the relative change then reads where they are against where
+    #: they were), short enough to follow slow lighting changes.
+    time_s: float = Field(10.0, gt=0.0)
+    #: A pixel's background counts once its views weigh this much (fewer: relative 0).
+    min_views: float = Field(2.0, gt=0.0)
+    #: A wall unseen this long loses its background (s).
+    forget_after_s: float = Field(120.0, gt=0.0)
+
+
 class PlanesOptions(Options):
     """The whole relay-wall front-end."""
 
     detector: DetectorOptions = DetectorOptions()
     tracker: TrackerOptions = TrackerOptions()
     rectify: RectifyOptions = RectifyOptions()
+    #: Each wall's running background, for the patches' ``relative`` change.
+    background: BackgroundOptions = BackgroundOptions()
     #: How the colour frame's 8-bit values encode intensity: undone to linear [0, 1].
     input_encoding: Literal["srgb", "gamma", "linear"] = "srgb"
     gamma: float = Field(2.2, gt=0.0)

@@ -1,5 +1,6 @@
 """The data set format: round trip, targets in the plane frame, resume, checksums, split."""
 
+import dataclasses
 import json
 from functools import partial
 
@@ -154,3 +155,34 @@ def test_synthetic_episodes_are_deterministic():
     np.testing.assert_array_equal(a.steps[1].planes[0].image, b.steps[1].planes[0].image)
     c = synthetic_episode(4, 1, steps=2)
     assert not np.array_equal(a.steps[1].planes[0].image, c.steps[1].planes[0].image)
+
+
+def test_relative_change_round_trips_and_feeds_a_relative_model(tmp_path, tiny):
+    ep = _episode(0, [(40, 40), (36, 48)])
+    rng = np.random.default_rng(5)
+    for s in ep.steps:
+        s.planes[:] = [dataclasses.replace(p, relative=rng.normal(0, 1e-2, p.image.shape)
+                                           .astype(np.float32)) for p in s.planes]
+    with DatasetWriter(tmp_path, scenario="unit", seed=0) as w:
+        w.write(ep)
+    net = tiny.net.model_copy(update={"mpp_input": "relative"})
+    ds = NlosStepDataset(tmp_path, net, planes_per_step=2, plane_order="largest")
+    got = ds.read_planes(0)
+    src = {p.plane_id: p for p in ep.steps[0].planes}
+    for p in got:  # float32 storage here: exact
+        np.testing.assert_array_equal(p.relative, src[p.plane_id].relative)
+    sample = ds[0]
+    # MPP-T's tokens are the relative change (masked), not the raw image
+    tokens = sample.planes[0].raw
+    assert np.abs(tokens).max() < 0.1 and np.abs(tokens).max() > 0
+
+
+def test_a_relative_model_names_the_missing_field(tmp_path, tiny):
+    from perception.errors import InputError
+    from perception.nlos.packing import patchify_patch
+
+    patch = _episode(0, [(40, 40)]).steps[0].planes[0]
+    net = tiny.net.model_copy(update={"mpp_input": "relative"})
+    with pytest.raises(InputError, match="plane 0: field 'relative' is missing"):
+        patchify_patch(patch, net)
+    assert patchify_patch(patch, tiny.net).raw.shape[0] > 0  # a raw model reads it

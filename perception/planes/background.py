@@ -1,0 +1,89 @@
+"""Each relay wall's running background, and a step's relative change against it.
+
+The hidden person changes a relay wall's brightness by ~1e-3 to 1e-2 of itself; the wall's own
+albedo texture and its lighting vary across it by tens of percent. A causal per-pixel mean of
+the wall's past views, in its rectified frame, is that static scene:
+
+    B_t = sum_k w_k I_k / sum_k w_k  over earlier views k,  w_k = exp(-(t - t_k) / time_s),
+    relative_t = I_t / B_t - 1       where the pixel has at least ``min_views`` of weight.
+
+``relative`` keeps the person's effect (against their recent mean) and divides the texture and
+the lighting out: background subtraction as in passive NLOS imaging (Bouman et al. 2017,
+"Turning corners into cameras"), causal so that it runs live. It is our addition to the
+paper, whose MPP-T reads raw planes and was trained and tested in one room each; to read an
+unseen room, the network needs the room divided out (measured: a linear probe on 25 cm cells
+of the doorway's relay wall reads the person's position 10 % better than the prior from this
+causal ``relative``, not at all from the raw planes). A wall's background outlives its
+leaving the view (the scene is static); walls unseen for ``forget_after_s`` are dropped.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from perception.planes.difference import place
+from perception.planes.options import BackgroundOptions
+from perception.planes.rectify import WallGrid
+
+F32 = NDArray[np.float32]
+
+
+@dataclass
+class _Wall:
+    total: F32  # (rows, cols, C) weighted sum of intensities
+    weight: F32  # (rows, cols) sum of weights
+    grid: WallGrid
+    t: float
+
+
+class WallBackgrounds:
+    """Per wall ID, the running background in the wall's (growing) rectified grid."""
+
+    def __init__(self, options: BackgroundOptions | None = None) -> None:
+        self.options = options or BackgroundOptions()
+        self._walls: dict[int, _Wall] = {}
+
+    def __len__(self) -> int:
+        return len(self._walls)
+
+    def relative(self, plane_id: int, t: float, image: F32, valid: NDArray[np.bool_],
+                 grid: WallGrid) -> F32:
+        """``image / background - 1`` against the wall's earlier views (0 where it has too
+        little background or ``valid`` is False); then folds ``image`` into the background."""
+        o = self.options
+        wall = self._walls.get(plane_id)
+        rel = np.zeros(image.shape, np.float32)
+        if wall is None:
+            total = np.zeros(image.shape, np.float32)
+            weight = np.zeros(valid.shape, np.float32)
+        else:
+            if wall.grid != grid:  # the wall's frame grew: old pixels keep their place
+                off = wall.grid.offset_in(grid)
+                total, _ = place(wall.total, wall.weight > 0, off, grid.shape)
+                weight, _ = place(wall.weight[..., None], wall.weight > 0, off, grid.shape)
+                weight = weight[..., 0]
+            else:
+                total, weight = wall.total, wall.weight
+            ok = valid & (weight >= o.min_views)
+            if ok.any():
+                bg = total[ok] / weight[ok, None]
+                good = (bg > 0).all(-1)
+                idx = np.flatnonzero(ok)[good]
+                flat = rel.reshape(-1, rel.shape[-1])
+                flat[idx] = image.reshape(-1, image.shape[-1])[idx] / bg[good] - 1.0
+            decay = np.float32(math.exp(-max(t - wall.t, 0.0) / o.time_s))
+            total = total * decay
+            weight = weight * decay
+        total += image * valid[..., None]
+        weight += valid
+        self._walls[plane_id] = _Wall(total, weight, grid, float(t))
+        return rel
+
+    def prune(self, t: float) -> None:
+        """Drop the backgrounds of walls unseen for ``forget_after_s``."""
+        limit = self.options.forget_after_s
+        self._walls = {k: w for k, w in self._walls.items() if t - w.t <= limit}
