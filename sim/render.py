@@ -96,16 +96,16 @@ def _geometry_kernel(ids, table, plane_table, fx, fy, cx, cy, person_id, gl_dept
 
 
 @nb.njit(cache=True, nogil=True)
-def _compose_kernel(ids, a, b, width, tex, off, const, dtex, doff, dconst, levels, wtex, woff,
+def _compose_kernel(ids, a, b, lods, tex, off, const, dtex, doff, dconst, levels, wtex, woff,
                     wshape, n_rects, person, background, grey, lum, out
                     ):  # pragma: no cover - compiled
     """One pass over the pixels: rect pixels gather their texel bilinearly, person pixels
     show ``person``, the rest ``background``; ``grey`` writes the luminance ``lum . rgb`` into
     ``out[:, 0]``. Rects with detail (``levels[k] > 0``) gather their transport texels times
     the inverse texel-mean texture ``wtex`` (when its grid ``wshape[k]`` is the texture's:
-    a smooth ``albedo x irradiance / pi``), times their detail texture, trilinearly from its
-    pyramid at the pixel's footprint. Returns the number of person pixels (the caller checks
-    it had a person radiance for them)."""
+    a smooth ``albedo x irradiance / pi``), times their detail texture, bilinearly from its
+    pyramid level ``lods`` (:func:`_footprint_kernel`). Returns the number of person
+    pixels (the caller checks it had a person radiance for them)."""
     seen = 0
     n = ids.size
     for p in range(n):
@@ -122,18 +122,9 @@ def _compose_kernel(ids, a, b, width, tex, off, const, dtex, doff, dconst, level
                 wb = woff[k]
             v0, v1, v2 = _bilinear_at(a[p], b[p], tex, off[k], const, k, wtex, wb)
             if nl > 0:
-                lod = _footprint_lod(ids, a, b, width, p, k, dconst[k * doff.shape[1]])
-                lod = min(lod, nl - 1.0)
-                l0 = int(lod)
-                j = k * doff.shape[1] + l0
-                d0, d1, d2 = _bilinear_at(a[p], b[p], dtex, doff[k, l0], dconst, j, wtex, -1)
-                f = lod - l0
-                if f > 0.0:
-                    e0, e1, e2 = _bilinear_at(a[p], b[p], dtex, doff[k, l0 + 1], dconst,
-                                              j + 1, wtex, -1)
-                    d0 += (e0 - d0) * f
-                    d1 += (e1 - d1) * f
-                    d2 += (e2 - d2) * f
+                j = k * doff.shape[1] + lods[p]
+                d0, d1, d2 = _bilinear_at(a[p], b[p], dtex, doff[k, lods[p]], dconst, j, wtex,
+                                          -1)
                 v0, v1, v2 = v0 * d0, v1 * d1, v2 * d2
         if grey:
             out[p, 0] = np.float32(v0) * lum[0] + np.float32(v1) * lum[1] \
@@ -143,30 +134,37 @@ def _compose_kernel(ids, a, b, width, tex, off, const, dtex, doff, dconst, level
     return seen
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
-def _footprint_lod(ids, a, b, width, p, k, c):  # pragma: no cover - compiled
-    """Pyramid level of pixel p's footprint on rect k (GL's rule: log2 of the longer of the
-    two pixel steps, in level-0 texels; ``c`` the level-0 lookup constants), from the wall
-    coordinates of the next pixel along the row and the column that sees the same rect
-    (the previous one at an edge); 0 where no neighbour sees it."""
-    n = ids.size
-    col = p % width
-    q = p + 1 if (col + 1 < width and ids[p + 1] == k) else (
-        p - 1 if (col > 0 and ids[p - 1] == k) else -1)
-    lx = 0.0
-    if q >= 0:
-        du = (a[q] - a[p]) * c[0]
-        dv = (b[q] - b[p]) * c[1]
-        lx = du * du + dv * dv
-    q = p + width if (p + width < n and ids[p + width] == k) else (
-        p - width if (p >= width and ids[p - width] == k) else -1)
-    ly = 0.0
-    if q >= 0:
-        du = (a[q] - a[p]) * c[0]
-        dv = (b[q] - b[p]) * c[1]
-        ly = du * du + dv * dv
-    rho2 = max(lx, ly)
-    return 0.5 * math.log2(rho2) if rho2 > 1.0 else 0.0
+@nb.njit(cache=True, nogil=True)
+def _footprint_kernel(ids, a, b, levels, dconst, depth, out):  # pragma: no cover - compiled
+    """Per pixel of a rect with detail, the pyramid level of its footprint (GL's rule: log2 of
+    the longer of the two pixel steps, in level-0 texels, rounded), from the wall coordinates of the
+    next pixel along the row and the column that sees the same rect (the previous one at an
+    edge); 0 where no neighbour sees it or the rect has no detail."""
+    h, w = ids.shape
+    for r in range(h):
+        for c in range(w):
+            k = ids[r, c]
+            out[r, c] = 0
+            if k < 0 or k >= levels.size or levels[k] == 0:
+                continue
+            ka, kb = dconst[k * depth, 0], dconst[k * depth, 1]
+            lx = 0.0
+            cc = c + 1 if (c + 1 < w and ids[r, c + 1] == k) else (
+                c - 1 if (c > 0 and ids[r, c - 1] == k) else -1)
+            if cc >= 0:
+                du = (a[r, cc] - a[r, c]) * ka
+                dv = (b[r, cc] - b[r, c]) * kb
+                lx = du * du + dv * dv
+            ly = 0.0
+            rr = r + 1 if (r + 1 < h and ids[r + 1, c] == k) else (
+                r - 1 if (r > 0 and ids[r - 1, c] == k) else -1)
+            if rr >= 0:
+                du = (a[rr, c] - a[r, c]) * ka
+                dv = (b[rr, c] - b[r, c]) * kb
+                ly = du * du + dv * dv
+            rho2 = max(lx, ly)
+            if rho2 > 1.0:  # the nearest level (GL's LINEAR_MIPMAP_NEAREST)
+                out[r, c] = min(int(0.5 * math.log2(rho2) + 0.5), levels[k] - 1)
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -183,19 +181,28 @@ def _bilinear_at(a, b, tex, base, const, k, wt, wbase):  # pragma: no cover - co
     dy = cols if y0 < const[k, 4] else 0
     fx, fy = x - x0, y - y0
     i00 = y0 * cols + x0
-    i01, i10, i11 = i00 + dx, i00 + dy, i00 + dy + dx
-    out0 = out1 = out2 = 0.0
-    for i, f in ((i00, (1.0 - fx) * (1.0 - fy)), (i01, fx * (1.0 - fy)),
-                 (i10, (1.0 - fx) * fy), (i11, fx * fy)):
-        if wbase >= 0:
-            out0 += f * tex[base + i, 0] * wt[wbase + i, 0]
-            out1 += f * tex[base + i, 1] * wt[wbase + i, 1]
-            out2 += f * tex[base + i, 2] * wt[wbase + i, 2]
-        else:
-            out0 += f * tex[base + i, 0]
-            out1 += f * tex[base + i, 1]
-            out2 += f * tex[base + i, 2]
-    return out0, out1, out2
+    i01, i10 = i00 + dx, i00 + dy
+    i11 = i10 + dx
+    w00, w01 = (1.0 - fx) * (1.0 - fy), fx * (1.0 - fy)
+    w10, w11 = (1.0 - fx) * fy, fx * fy
+    if wbase >= 0:  # fold the texel weights into the bilinear weights, per channel
+        o0 = (w00 * wt[wbase + i00, 0] * tex[base + i00, 0] + w01 * wt[wbase + i01, 0]
+              * tex[base + i01, 0] + w10 * wt[wbase + i10, 0] * tex[base + i10, 0]
+              + w11 * wt[wbase + i11, 0] * tex[base + i11, 0])
+        o1 = (w00 * wt[wbase + i00, 1] * tex[base + i00, 1] + w01 * wt[wbase + i01, 1]
+              * tex[base + i01, 1] + w10 * wt[wbase + i10, 1] * tex[base + i10, 1]
+              + w11 * wt[wbase + i11, 1] * tex[base + i11, 1])
+        o2 = (w00 * wt[wbase + i00, 2] * tex[base + i00, 2] + w01 * wt[wbase + i01, 2]
+              * tex[base + i01, 2] + w10 * wt[wbase + i10, 2] * tex[base + i10, 2]
+              + w11 * wt[wbase + i11, 2] * tex[base + i11, 2])
+        return o0, o1, o2
+    o0 = (w00 * tex[base + i00, 0] + w01 * tex[base + i01, 0] + w10 * tex[base + i10, 0]
+          + w11 * tex[base + i11, 0])
+    o1 = (w00 * tex[base + i00, 1] + w01 * tex[base + i01, 1] + w10 * tex[base + i10, 1]
+          + w11 * tex[base + i11, 1])
+    o2 = (w00 * tex[base + i00, 2] + w01 * tex[base + i01, 2] + w10 * tex[base + i10, 2]
+          + w11 * tex[base + i11, 2])
+    return o0, o1, o2
 
 
 # ----------------------------------------------------------------------------- options
@@ -828,7 +835,9 @@ def compose_radiance(vis: Visibility, atlas: RadianceAtlas, person_radiance: NDA
     bg = np.zeros(3, np.float32) if background is None else np.asarray(background, np.float32)
     pr = (np.zeros(3, np.float32) if person_radiance is None
           else np.asarray(person_radiance, np.float32))
-    seen = _compose_kernel(ids, vis.a.reshape(-1), vis.b.reshape(-1), vis.ids.shape[-1], tex,
+    lods = np.empty(vis.ids.shape, np.int32)
+    _footprint_kernel(vis.ids, vis.a, vis.b, levels, dconst, doff.shape[1], lods)
+    seen = _compose_kernel(ids, vis.a.reshape(-1), vis.b.reshape(-1), lods.reshape(-1), tex,
                            off, const, dtex, doff, dconst, levels, wtex, woff, wshape, n, pr, bg,
                            grey, LUMINANCE, out)
     if seen and person_radiance is None:
