@@ -51,6 +51,10 @@ class NetOptions(Options):
     #: perception/planes/background.py; our deviation: it divides the unseen room's texture and
     #: lighting out, which a raw plane leaves ~100 times above the person's signal).
     mpp_input: Literal["raw", "relative"] = "raw"
+    #: With ``relative``: changes larger than this are not the person's (who changes a wall
+    #: by a few percent at most) but a mask edge or a wall's first views: they read as 0.
+    #: Measured on the default data: median |relative| 0.4 %, 99th percentile 14 %.
+    relative_clip: float = pydantic.Field(0.05, gt=0.0)
 
     @pydantic.model_validator(mode="after")
     def _check(self) -> NetOptions:

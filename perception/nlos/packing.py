@@ -135,14 +135,15 @@ def patchify(
 
 def mpp_image(patch, opts: NetOptions) -> NDArray[np.floating]:
     """What MPP-T reads of a ``PlanePatch``: its raw image or its relative change
-    (``opts.mpp_input``)."""
+    (``opts.mpp_input``; changes beyond ``opts.relative_clip`` read as 0)."""
     if opts.mpp_input == "raw":
         return patch.image
     if patch.relative is None:
         raise InputError(f"plane {patch.plane_id}: field 'relative' is missing; this model "
                          "reads each wall's change against its running background (a "
                          "perception.planes front-end, or a data set generated with one)")
-    return patch.relative
+    rel = np.asarray(patch.relative, np.float32)
+    return np.where(np.abs(rel) <= opts.relative_clip, rel, np.float32(0))
 
 
 def patchify_patch(patch, opts: NetOptions) -> PlaneTokens:

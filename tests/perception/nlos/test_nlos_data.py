@@ -186,3 +186,15 @@ def test_a_relative_model_names_the_missing_field(tmp_path, tiny):
     with pytest.raises(InputError, match="plane 0: field 'relative' is missing"):
         patchify_patch(patch, net)
     assert patchify_patch(patch, tiny.net).raw.shape[0] > 0  # a raw model reads it
+
+
+def test_relative_changes_beyond_the_clip_read_as_zero(tiny):
+    from perception.nlos.packing import mpp_image
+
+    patch = _episode(0, [(40, 40)]).steps[0].planes[0]
+    rel = np.full(patch.image.shape, 0.01, np.float32)
+    rel[:5] = 0.2  # a mask edge, not the person
+    patch = dataclasses.replace(patch, relative=rel)
+    net = tiny.net.model_copy(update={"mpp_input": "relative", "relative_clip": 0.05})
+    got = mpp_image(patch, net)
+    assert (got[:5] == 0).all() and np.allclose(got[5:], 0.01)
