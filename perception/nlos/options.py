@@ -55,6 +55,10 @@ class NetOptions(Options):
     #: by a few percent at most) but a mask edge or a wall's first views: they read as 0.
     #: Measured on the default data: median |relative| 0.4 %, 99th percentile 14 %.
     relative_clip: float = pydantic.Field(0.05, gt=0.0)
+    #: With ``relative``: Gaussian low-pass of the relative change (sigma in metres on the
+    #: wall, normalised over the valid pixels; 0 = none). The person's effect is smooth over
+    #: tens of centimetres, the pixel noise is not.
+    relative_blur_m: float = pydantic.Field(0.0, ge=0.0)
 
     @pydantic.model_validator(mode="after")
     def _check(self) -> NetOptions:

@@ -143,7 +143,15 @@ def mpp_image(patch, opts: NetOptions) -> NDArray[np.floating]:
                          "reads each wall's change against its running background (a "
                          "perception.planes front-end, or a data set generated with one)")
     rel = np.asarray(patch.relative, np.float32)
-    return np.where(np.abs(rel) <= opts.relative_clip, rel, np.float32(0))
+    rel = np.where(np.abs(rel) <= opts.relative_clip, rel, np.float32(0))
+    if opts.relative_blur_m > 0:
+        sigma = opts.relative_blur_m * rel.shape[1] / float(patch.size_m[0])  # in pixels
+        known = ((rel != 0).any(-1) & np.asarray(patch.valid, bool)).astype(np.float32)
+        num = cv2.GaussianBlur(rel * known[..., None], (0, 0), sigma).reshape(rel.shape)
+        den = cv2.GaussianBlur(known, (0, 0), sigma)
+        rel = np.where(den[..., None] > 0.05, num / np.maximum(den, 1e-6)[..., None],
+                       np.float32(0)).astype(np.float32)
+    return rel
 
 
 def patchify_patch(patch, opts: NetOptions) -> PlaneTokens:

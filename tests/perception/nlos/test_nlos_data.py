@@ -198,3 +198,22 @@ def test_relative_changes_beyond_the_clip_read_as_zero(tiny):
     net = tiny.net.model_copy(update={"mpp_input": "relative", "relative_clip": 0.05})
     got = mpp_image(patch, net)
     assert (got[:5] == 0).all() and np.allclose(got[5:], 0.01)
+
+
+def test_relative_blur_keeps_a_smooth_change_and_suppresses_pixel_noise(tiny):
+    from perception.nlos.packing import mpp_image
+
+    rng = np.random.default_rng(3)
+    patch = _episode(0, [(60, 90)]).steps[0].planes[0]  # 9 x 6 m at 10 cm pixels
+    patch = dataclasses.replace(patch, valid=np.ones((60, 90), bool))
+    cols = np.arange(90) / 90.0
+    smooth = (0.01 * np.cos(2 * np.pi * cols))[None, :, None] * np.ones((60, 1, 3))
+    noise = rng.normal(0, 0.01, smooth.shape)
+    patch = dataclasses.replace(patch, relative=(smooth + noise).astype(np.float32))
+    net = tiny.net.model_copy(update={"mpp_input": "relative", "relative_blur_m": 0.3})
+    got = mpp_image(patch, net)
+    inner = np.s_[10:-10, 10:-10]
+    err_blur = np.sqrt(np.mean((got[inner] - smooth[inner]) ** 2))
+    err_raw = np.sqrt(np.mean(noise[inner] ** 2))
+    assert err_blur < 0.2 * err_raw  # noise down by ~sqrt(4 pi sigma^2) = 10x at 3 px
+    assert np.corrcoef(got[inner].ravel(), smooth[inner].ravel())[0, 1] > 0.95
