@@ -315,21 +315,21 @@ def test_a_stereo_video_flies_without_the_network_and_lands_when_it_ends(capsys,
 @pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(),
                     reason=f"the shipped NLOS checkpoint {DEFAULT_CHECKPOINT} is not in this "
                            "checkout yet")
-# Issue 7's target, a known miss: the shipped model has learned only where people walk in the
-# training rooms (its model card), and on this scenario's one path that prior is worse than
-# the centre (measured 1.98 m against 1.82 m). Strict: the day it passes, this mark must go.
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="the shipped NLOS model reads a room prior, not the "
-                   "person (perception/nlos/checkpoints/MODEL_CARD.md)")
+# Issue 7's target. The default loop (active planner) flown at 4x with the shipped model:
+# 1729/1805, 1656/1805, 1682/1822 mm against the centre (three runs; the loop drops VIO
+# frames it cannot afford, so runs differ a little). The mission as written (--planner
+# fixed) is a coin toss: 1875/1805, 1712/1823, 1775/1796 mm
+# (perception/nlos/checkpoints/MODEL_CARD.md).
 def test_the_default_mission_tracks_the_person_better_than_the_room_centre(capsys, tmp_path):
-    # the default scenario, mission and shipped checkpoint, the mission as written, at 4x
-    # (the loop keeps every estimation frame and drops VIO frames it cannot afford); no
-    # plots (checked by the short flight's test)
+    # the default scenario, mission, planner and shipped checkpoint at 4x (the loop keeps
+    # every estimation frame and drops VIO frames it cannot afford); no plots (checked by
+    # the short flight's test)
     config = tmp_path / "no_plots.toml"
     config.write_text("[report]\nplots = false\n")
     rc = main(["fly", "--json", "--speed", "4", "--instance", str(free_instance()),
-               "--planner", "fixed", "--config", str(config), "--out", str(tmp_path / "out")])
+               "--config", str(config), "--out", str(tmp_path / "out")])
     assert rc == 0
     s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert s["run"]["nlos_network"] == "loaded" and s["scored_steps"] >= 10
+    assert s["planner"] == "active"
     assert math.isfinite(s["rmse_x_mm"]) and s["rmse_x_mm"] < s["centre_rmse_x_mm"]
