@@ -235,11 +235,14 @@ def test_ctrl_c_lands_the_vehicle_and_keeps_the_recording(files, tmp_path):
     # its time building the simulated room (the loop is the same; the in-process Ctrl-C test
     # in test_loop.py flies the simulator's cameras)
     out, video = tmp_path / "interrupted", tmp_path / "sbs.avi"
-    side_by_side_video(video, 150, 10.0)  # 15 s: longer than the flight until Ctrl-C
+    side_by_side_video(video, 300, 10.0)  # 30 s: longer than the flight until Ctrl-C
     config = tmp_path / "fly.toml"
     config.write_text('[camera]\nlayout = "side_by_side"\n[report]\nplots = false\n')
     env = {**os.environ, "PYOPENGL_PLATFORM": "egl", "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "missions.cli.main", "fly", "--speed", "4",
+    # At 2x the mission lasts ~15 s of wall time after take-off, so a loaded host that reads
+    # "reached takeoff" late still interrupts the flight (at 4x, under CI load, a run ended
+    # with rc 0: the signal came after the mission had finished, when SIGINT is held).
+    proc = subprocess.Popen([sys.executable, "-m", "missions.cli.main", "fly", "--speed", "2",
                              "--instance", "69", "--camera", str(video), "--config",
                              str(config), "--mission", files["mission"], "--checkpoint",
                              files["checkpoint"], "--out", str(out)], cwd=ROOT, env=env,
