@@ -109,9 +109,10 @@ def test_realsense_without_its_sdk_is_refused_before_anything_starts(capsys):
 def test_a_real_vehicle_failing_preflight_checks_is_not_flown(capsys, files):
     no_fence = files["dir"] / "no_fence.toml"
     no_fence.write_text(NO_FENCE)
-    sitl = SitlVehicle(SitlOptions(speed=2.0, instance=64)).start()
+    instance = free_instance()
+    sitl = SitlVehicle(SitlOptions(speed=2.0, instance=instance)).start()
     try:
-        common = ["fly", "--connect", "udpin://0.0.0.0:14604", "--real",
+        common = ["fly", "--connect", f"udpin://0.0.0.0:{14540 + instance}", "--real",
                   "--scenario", files["scenario"], "--checkpoint", files["checkpoint"],
                   "--out", str(files["dir"] / "real"), "--config", files["preflight"]]
         # a mission without a geofence
@@ -138,7 +139,7 @@ def flight(files):
     out = files["dir"] / "flight"
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
-        rc = main(["fly", "--json", *flags(files, 65, out)])
+        rc = main(["fly", "--json", *flags(files, free_instance(), out)])
     return rc, out, printed.getvalue()
 
 
@@ -235,15 +236,15 @@ def test_ctrl_c_lands_the_vehicle_and_keeps_the_recording(files, tmp_path):
     # its time building the simulated room (the loop is the same; the in-process Ctrl-C test
     # in test_loop.py flies the simulator's cameras)
     out, video = tmp_path / "interrupted", tmp_path / "sbs.avi"
-    side_by_side_video(video, 300, 10.0)  # 30 s: longer than the flight until Ctrl-C
+    side_by_side_video(video, 150, 10.0)  # 15 s: longer than the flight until Ctrl-C
     config = tmp_path / "fly.toml"
     config.write_text('[camera]\nlayout = "side_by_side"\n[report]\nplots = false\n')
     env = {**os.environ, "PYOPENGL_PLATFORM": "egl", "PYTHONUNBUFFERED": "1"}
-    # At 2x the mission lasts ~15 s of wall time after take-off, so a loaded host that reads
-    # "reached takeoff" late still interrupts the flight (at 4x, under CI load, a run ended
-    # with rc 0: the signal came after the mission had finished, when SIGINT is held).
-    proc = subprocess.Popen([sys.executable, "-m", "missions.cli.main", "fly", "--speed", "2",
-                             "--instance", "69", "--camera", str(video), "--config",
+    # A reserved instance: a fixed one (69) shares a port with instance 29 of the flight
+    # tests (14580 + 29 = 14540 + 69): under -n 2 two CI runs flew to the end without the
+    # Ctrl-C taking effect.
+    proc = subprocess.Popen([sys.executable, "-m", "missions.cli.main", "fly", "--speed", "4",
+                             "--instance", str(free_instance()), "--camera", str(video), "--config",
                              str(config), "--mission", files["mission"], "--checkpoint",
                              files["checkpoint"], "--out", str(out)], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -289,7 +290,8 @@ def test_a_stereo_video_flies_without_the_network_and_lands_when_it_ends(capsys,
     config.write_text('[camera]\nlayout = "side_by_side"\nbaseline_m = 0.05\n')
     # the shipped checkpoint is not there: a warning, then perception without the network
     monkeypatch.setattr(fly_cli, "DEFAULT_CHECKPOINT", tmp_path / "absent.safetensors")
-    rc = main(["fly", "--json", "--speed", "4", "--instance", "70", "--camera", str(video),
+    rc = main(["fly", "--json", "--speed", "4", "--instance", str(free_instance()),
+               "--camera", str(video),
                "--config", str(config), "--mission", files["mission"], "--out", str(out)])
     captured = capsys.readouterr()
     assert rc == 0, captured.err
