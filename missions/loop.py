@@ -16,8 +16,10 @@
    has no frame left: the vehicle lands first -- the loop waits (bounded) for the autopilot's
    auto-disarm, and the summary -- the figures of ``pathfinder fly --json``, and the vehicle's
    final state as its telemetry reports it (``vehicle_final``) -- goes to the recorders.
-   SIGINT is ignored while landing and while the recorders write (a second Ctrl-C must not
-   leave the vehicle in the air or the recording half-written).
+   In flight, SIGINT sets a flag the loop checks every camera step (a KeyboardInterrupt could
+   be swallowed by whatever library the main thread is in); it is ignored while landing and
+   while the recorders write (a second Ctrl-C must not leave the vehicle in the air or the
+   recording half-written).
 
 Pacing (our design choice, measured by ``pathfinder bench fly``): the vehicle runs on its own
 clock (real time, or ``--speed K``) and is never paused; the loop follows it and *drops
@@ -167,6 +169,22 @@ def _sigint_held() -> Iterator[None]:
         signal.signal(signal.SIGINT, old)
 
 
+@contextlib.contextmanager
+def _sigint_requested() -> Iterator[threading.Event]:
+    """An event that SIGINT sets (main thread only; elsewhere it never fires), checked once a
+    camera step: a Ctrl-C then always reaches the loop, even when it arrives inside a library
+    that turns a KeyboardInterrupt into something else or swallows it."""
+    stop = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    old = signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        yield stop
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
 # ============================================================================ the loop
 class ClosedLoop:
     """One flight: source -> pipeline -> vehicle (external vision) and pilot, recorded."""
@@ -240,30 +258,13 @@ class ClosedLoop:
         self._t_flight0: float | None = None
         self._t_done: float | None = None
         interrupted, error = False, None
-        k = -1
+        self._k = -1
         try:
-            while not self.pilot.done:
-                k = self._next_index(k)
-                state = self._process(k)
-                t_flight0 = self._t_flight0
-                if t_flight0 is None and self._t_last >= o.ground_s:
-                    self.pilot.start()
-                    self._t_flight0 = t_flight0 = float(self.vehicle.vehicle_time)
-                if t_flight0 is not None:
-                    self.pilot.update(float(self.vehicle.vehicle_time), self.pipeline.last_person,
-                                      self.vehicle.latest())
-                    if self.vehicle.vehicle_time - t_flight0 > o.flight_timeout_s:
-                        raise MissionsError(f"the flight took more than {o.flight_timeout_s:g} "
-                                            "s of vehicle time: landing and giving up")
-                self._show(state)
-                if getattr(src, "exhausted", False) and not self.pilot.done:
-                    # a video file (or a recording) has no frame left: nothing more to see
-                    self.event("source_ended", "the camera source has no more frames: landing")
-                    self._land("after the source ended")
-                    break
+            with _sigint_requested() as stop:
+                self._fly(stop)
             self._t_done = float(self.vehicle.vehicle_time)
             if o.catch_up and not getattr(src, "exhausted", False):
-                self._catch_up(k)
+                self._catch_up(self._k)
         except KeyboardInterrupt:
             interrupted = True
             self.event("interrupted", "Ctrl-C: landing")
@@ -288,6 +289,33 @@ class ClosedLoop:
                 self.recorder.close(summary)
                 self.summary = summary
         return summary
+
+    def _fly(self, stop: threading.Event) -> None:
+        """The camera steps until the pilot is done (KeyboardInterrupt once ``stop`` is set)."""
+        o, src = self.options, self.source
+        k = -1
+        while not self.pilot.done:
+            if stop.is_set():
+                raise KeyboardInterrupt
+            k = self._next_index(k)
+            self._k = k
+            state = self._process(k)
+            t_flight0 = self._t_flight0
+            if t_flight0 is None and self._t_last >= o.ground_s:
+                self.pilot.start()
+                self._t_flight0 = t_flight0 = float(self.vehicle.vehicle_time)
+            if t_flight0 is not None:
+                self.pilot.update(float(self.vehicle.vehicle_time), self.pipeline.last_person,
+                                  self.vehicle.latest())
+                if self.vehicle.vehicle_time - t_flight0 > o.flight_timeout_s:
+                    raise MissionsError(f"the flight took more than {o.flight_timeout_s:g} "
+                                        "s of vehicle time: landing and giving up")
+            self._show(state)
+            if getattr(src, "exhausted", False) and not self.pilot.done:
+                # a video file (or a recording) has no frame left: nothing more to see
+                self.event("source_ended", "the camera source has no more frames: landing")
+                self._land("after the source ended")
+                break
 
     def _process(self, k: int) -> Any:
         """Camera step ``k``: read, perception, figures, recorder; returns the telemetry."""
