@@ -16,8 +16,8 @@ the transport's textures are read in place from its one flat texel array
 Anti-aliasing: a real pixel integrates the wall over its footprint, a point sample does not.
 Textured rects are therefore drawn as the transport's smooth ``albedo x irradiance / pi``
 (its texels divided by their mean texture) times the fine texture taken from a mip pyramid
-at the pixel's footprint (GL's trilinear rule, the footprint from the neighbouring pixels'
-wall coordinates). Measured on a relay wall seen through the default scene's doorway (6-9 m,
+at the pixel's footprint (GL's nearest-level rule, the footprint from the neighbouring
+pixels' wall coordinates). Measured on a relay wall seen through the default scene's doorway (6-9 m,
 obliquely): point sampling changed a 25 cm patch's brightness by 6.1 % RMS between
 consecutive 0.5 s steps, filtering by 1.7 % (untextured walls: 1.3 %, mostly the person).
 
@@ -96,19 +96,17 @@ def _geometry_kernel(ids, table, plane_table, fx, fy, cx, cy, person_id, gl_dept
 
 
 @nb.njit(cache=True, nogil=True)
-def _compose_kernel(ids, a, b, lods, tex, off, const, dtex, doff, dconst, levels, wtex, woff,
-                    wshape, n_rects, person, background, grey, lum, out
-                    ):  # pragma: no cover - compiled
+def _compose_kernel(ids, a, b, lods, tex, off, const, dtex, doff, dconst, levels, wtex, wbase,
+                    n_rects, person, background, grey, lum, out):  # pragma: no cover - compiled
     """One pass over the pixels: rect pixels gather their texel bilinearly, person pixels
     show ``person``, the rest ``background``; ``grey`` writes the luminance ``lum . rgb`` into
     ``out[:, 0]``. Rects with detail (``levels[k] > 0``) gather their transport texels times
-    the inverse texel-mean texture ``wtex`` (when its grid ``wshape[k]`` is the texture's:
-    a smooth ``albedo x irradiance / pi``), times their detail texture, bilinearly from its
-    pyramid level ``lods`` (:func:`_footprint_kernel`). Returns the number of person
+    the inverse texel-mean texture ``wtex`` from ``wbase[k]`` (where >= 0: a smooth ``albedo
+    x irradiance / pi``), times their detail texture, bilinearly from its pyramid level
+    ``lods`` (:func:`_footprint_kernel`). Returns the number of person
     pixels (the caller checks it had a person radiance for them)."""
     seen = 0
-    n = ids.size
-    for p in range(n):
+    for p in range(ids.size):
         k = ids[p]
         if k < 0:
             v0, v1, v2 = background[0], background[1], background[2]
@@ -116,12 +114,8 @@ def _compose_kernel(ids, a, b, lods, tex, off, const, dtex, doff, dconst, levels
             seen += 1
             v0, v1, v2 = person[0], person[1], person[2]
         else:
-            nl = levels[k]
-            wb = -1
-            if nl > 0 and wshape[k, 0] == const[k, 4] + 1.0 and wshape[k, 1] == const[k, 5]:
-                wb = woff[k]
-            v0, v1, v2 = _bilinear_at(a[p], b[p], tex, off[k], const, k, wtex, wb)
-            if nl > 0:
+            v0, v1, v2 = _bilinear_at(a[p], b[p], tex, off[k], const, k, wtex, wbase[k])
+            if levels[k] > 0:
                 j = k * doff.shape[1] + lods[p]
                 d0, d1, d2 = _bilinear_at(a[p], b[p], dtex, doff[k, lods[p]], dconst, j, wtex,
                                           -1)
@@ -676,11 +670,10 @@ def _pack_detail(detail: Mapping[int, tuple], n_rects: int) -> tuple:
     wshape = np.zeros((n_rects, 2))
     wparts, m = [np.ones((1, 3), np.float32)], 1
     for k, e in entries.items():
-        if len(e) > 2 and e[2] is not None:
-            w = np.asarray(e[2], np.float32)
-            woff[k], wshape[k] = m, w.shape[:2]
-            wparts.append(w.reshape(-1, 3))
-            m += w.shape[0] * w.shape[1]
+        w = np.asarray(e[2], np.float32)
+        woff[k], wshape[k] = m, w.shape[:2]
+        wparts.append(w.reshape(-1, 3))
+        m += w.shape[0] * w.shape[1]
     return (np.concatenate(parts), offset, const, levels, np.concatenate(wparts), woff,
             wshape)
 
@@ -699,7 +692,7 @@ def detail_pyramid(tex: F32, const: F64) -> list[tuple[F32, F64]]:
     covers ~4 cm of wall, four 1 cm texels of a brick or poster texture: with point samples,
     a 25 cm patch of wall changed by ~5 % from one viewpoint to the next, five times the
     hidden person's signal. Sampling the level whose texels match the footprint (GL's
-    trilinear filtering) keeps the area mean.
+    mipmapping) keeps the area mean.
     """
     cols = int(const[5])
     rows = len(tex) // cols
@@ -835,10 +828,14 @@ def compose_radiance(vis: Visibility, atlas: RadianceAtlas, person_radiance: NDA
     bg = np.zeros(3, np.float32) if background is None else np.asarray(background, np.float32)
     pr = (np.zeros(3, np.float32) if person_radiance is None
           else np.asarray(person_radiance, np.float32))
+    # Per rect, where its texel weights start: only where they fit the texture it is drawn
+    # with (a caller's own textures may have another grid than the transport's).
+    fits = (levels > 0) & (wshape[:, 0] == const[:, 4] + 1) & (wshape[:, 1] == const[:, 5])
+    wbase = np.where(fits, woff, -1)
     lods = np.empty(vis.ids.shape, np.int32)
     _footprint_kernel(vis.ids, vis.a, vis.b, levels, dconst, doff.shape[1], lods)
     seen = _compose_kernel(ids, vis.a.reshape(-1), vis.b.reshape(-1), lods.reshape(-1), tex,
-                           off, const, dtex, doff, dconst, levels, wtex, woff, wshape, n, pr, bg,
+                           off, const, dtex, doff, dconst, levels, wtex, wbase, n, pr, bg,
                            grey, LUMINANCE, out)
     if seen and person_radiance is None:
         raise ValueError("the person is in view but no person radiance was given")
