@@ -12,8 +12,8 @@ the lighting out: background subtraction as in passive NLOS imaging (Bouman et a
 "Turning corners into cameras"), causal so that it runs live. It is our addition to the
 paper, whose MPP-T reads raw planes and was trained and tested in one room each; to read an
 unseen room, the network needs the room divided out (measured: a linear probe on 25 cm cells
-of the doorway's relay wall reads the person's position 10 % better than the prior from this
-causal ``relative``, not at all from the raw planes). A wall's background outlives its
+of the doorway's relay wall reads the person's position 10 % better than the mean position
+from this causal ``relative``). A wall's background outlives its
 leaving the view (the scene is static); walls unseen for ``forget_after_s`` are dropped.
 """
 
@@ -34,8 +34,7 @@ F32 = NDArray[np.float32]
 
 @dataclass
 class _Wall:
-    total: F32  # (rows, cols, C) weighted sum of intensities
-    weight: F32  # (rows, cols) sum of weights
+    acc: F32  # (rows, cols, C + 1): weighted sum of intensities, then the sum of weights
     grid: WallGrid
     t: float
 
@@ -58,29 +57,18 @@ class WallBackgrounds:
         wall = self._walls.get(plane_id)
         rel = np.zeros(image.shape, np.float32)
         if wall is None:
-            total = np.zeros(image.shape, np.float32)
-            weight = np.zeros(valid.shape, np.float32)
+            acc = np.zeros(image.shape[:2] + (image.shape[2] + 1,), np.float32)
         else:
+            acc = wall.acc
             if wall.grid != grid:  # the wall's frame grew: old pixels keep their place
-                off = wall.grid.offset_in(grid)
-                total, _ = place(wall.total, wall.weight > 0, off, grid.shape)
-                weight, _ = place(wall.weight[..., None], wall.weight > 0, off, grid.shape)
-                weight = weight[..., 0]
-            else:
-                total, weight = wall.total, wall.weight
-            ok = valid & (weight >= o.min_views)
-            if ok.any():
-                bg = total[ok] / weight[ok, None]
-                good = (bg > 0).all(-1)
-                idx = np.flatnonzero(ok)[good]
-                flat = rel.reshape(-1, rel.shape[-1])
-                flat[idx] = image.reshape(-1, image.shape[-1])[idx] / bg[good] - 1.0
-            decay = np.float32(math.exp(-max(t - wall.t, 0.0) / o.time_s))
-            total = total * decay
-            weight = weight * decay
-        total += image * valid[..., None]
-        weight += valid
-        self._walls[plane_id] = _Wall(total, weight, grid, float(t))
+                acc, _ = place(acc, acc[..., -1] > 0, wall.grid.offset_in(grid), grid.shape)
+            total, weight = acc[..., :-1], acc[..., -1]
+            ok = valid & (weight >= o.min_views) & (total > 0).all(-1)
+            rel[ok] = image[ok] * weight[ok, None] / total[ok] - 1.0
+            acc = acc * np.float32(math.exp(-max(t - wall.t, 0.0) / o.time_s))
+        acc[..., :-1] += image * valid[..., None]
+        acc[..., -1] += valid
+        self._walls[plane_id] = _Wall(acc, grid, float(t))
         return rel
 
     def prune(self, t: float) -> None:
