@@ -22,6 +22,7 @@ from perception.nlos.data import (
     EPISODE_FORMAT,
     DatasetError,
     read_manifest,
+    read_plane,
     verify_dataset,
 )
 from perception.types import PlanePatch
@@ -69,26 +70,11 @@ def read_planes(f: h5py.File) -> list[list[PlanePatch]]:
     start, count = f["steps/plane_start"][:], f["steps/plane_count"][:]
     tab = {k: g[k][:] for k in ("plane_id", "t", "world_from_plane", "size_m", "size_px",
                                 "shape", "valid_px")}
-    image, diff, valid = g["image"], g["diff"], g["valid"]
-    relative = g.get("relative")
     out: list[list[PlanePatch]] = []
     for s in range(len(start)):
         rows = np.arange(start[s], start[s] + count[s])
         rows = rows[np.argsort(-tab["valid_px"][rows], kind="stable")]
-        step = []
-        for r in rows:
-            h, w = (int(x) for x in tab["shape"][r])
-            step.append(PlanePatch(
-                plane_id=int(tab["plane_id"][r]), t=float(tab["t"][r]),
-                image=image[r, :h, :w].astype(np.float32),
-                diff=diff[r, :h, :w].astype(np.float32),
-                valid=valid[r, :h, :w].astype(bool),
-                world_from_plane=tab["world_from_plane"][r].astype(np.float64),
-                size_m=(float(tab["size_m"][r][0]), float(tab["size_m"][r][1])),
-                size_px=(int(tab["size_px"][r][0]), int(tab["size_px"][r][1])),
-                relative=(relative[r, :h, :w].astype(np.float32) if relative is not None
-                          else None)))
-        out.append(step)
+        out.append([read_plane(g, tab, int(r)) for r in rows])
     return out
 
 

@@ -510,6 +510,23 @@ class TrainBatch:
                           self.step_index.to(device), self.num_steps)
 
 
+def read_plane(planes: h5py.Group, tables: dict[str, NDArray], r: int) -> PlanePatch:
+    """Stored plane ``r`` of an episode file's ``planes`` group; ``tables`` holds its small
+    per-plane arrays (``plane_id``, ``t``, ``world_from_plane``, ``size_m``, ``size_px``,
+    ``shape``), read once per episode."""
+    h, w = (int(x) for x in tables["shape"][r])
+    relative = planes.get("relative")
+    return PlanePatch(
+        plane_id=int(tables["plane_id"][r]), t=float(tables["t"][r]),
+        image=planes["image"][r, :h, :w].astype(np.float32),
+        diff=planes["diff"][r, :h, :w].astype(np.float32),
+        valid=planes["valid"][r, :h, :w].astype(bool),
+        world_from_plane=np.asarray(tables["world_from_plane"][r], np.float64),
+        size_m=(float(tables["size_m"][r][0]), float(tables["size_m"][r][1])),
+        size_px=(int(tables["size_px"][r][0]), int(tables["size_px"][r][1])),
+        relative=(relative[r, :h, :w].astype(np.float32) if relative is not None else None))
+
+
 class NlosStepDataset(torch.utils.data.Dataset):
     """Streams steps from a data set's episode files (opened lazily, per worker process).
 
@@ -612,23 +629,7 @@ class NlosStepDataset(torch.utils.data.Dataset):
         """The selected planes of item ``i`` as ``PlanePatch`` objects."""
         episode, _, rows = self.items[i]
         g = self._file(episode)["planes"]
-        image, diff, valid = g["image"], g["diff"], g["valid"]
-        relative = g.get("relative")
-        tab = self._tables[episode]
-        out = []
-        for r in rows:
-            h, w = (int(x) for x in tab["shape"][r])
-            out.append(PlanePatch(
-                plane_id=int(tab["plane_id"][r]), t=float(tab["t"][r]),
-                image=image[r, :h, :w].astype(np.float32),
-                diff=diff[r, :h, :w].astype(np.float32),
-                valid=valid[r, :h, :w].astype(bool),
-                world_from_plane=tab["world_from_plane"][r],
-                size_m=tuple(float(x) for x in tab["size_m"][r]),
-                size_px=tuple(int(x) for x in tab["size_px"][r]),
-                relative=(relative[r, :h, :w].astype(np.float32) if relative is not None
-                          else None)))
-        return out
+        return [read_plane(g, self._tables[episode], int(r)) for r in rows]
 
     def __getitem__(self, i: int) -> StepSample:
         episode, step, _ = self.items[i]
