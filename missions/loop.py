@@ -258,13 +258,12 @@ class ClosedLoop:
         self._t_flight0: float | None = None
         self._t_done: float | None = None
         interrupted, error = False, None
-        self._k = -1
         try:
             with _sigint_requested() as stop:
-                self._fly(stop)
+                k = self._fly(stop)
             self._t_done = float(self.vehicle.vehicle_time)
             if o.catch_up and not getattr(src, "exhausted", False):
-                self._catch_up(self._k)
+                self._catch_up(k)
         except KeyboardInterrupt:
             interrupted = True
             self.event("interrupted", "Ctrl-C: landing")
@@ -290,15 +289,15 @@ class ClosedLoop:
                 self.summary = summary
         return summary
 
-    def _fly(self, stop: threading.Event) -> None:
-        """The camera steps until the pilot is done (KeyboardInterrupt once ``stop`` is set)."""
+    def _fly(self, stop: threading.Event) -> int:
+        """The camera steps until the pilot is done (KeyboardInterrupt once ``stop`` is set);
+        returns the last step's index."""
         o, src = self.options, self.source
         k = -1
         while not self.pilot.done:
             if stop.is_set():
                 raise KeyboardInterrupt
             k = self._next_index(k)
-            self._k = k
             state = self._process(k)
             t_flight0 = self._t_flight0
             if t_flight0 is None and self._t_last >= o.ground_s:
@@ -316,6 +315,7 @@ class ClosedLoop:
                 self.event("source_ended", "the camera source has no more frames: landing")
                 self._land("after the source ended")
                 break
+        return k
 
     def _process(self, k: int) -> Any:
         """Camera step ``k``: read, perception, figures, recorder; returns the telemetry."""
