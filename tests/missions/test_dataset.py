@@ -236,7 +236,9 @@ def ray_head(monkeypatch):
     try:
         yield address
     finally:
-        os.killpg(proc.pid, signal.SIGTERM)  # the group this fixture started, by its id
+        # SIGINT: `ray start --block` tears its node down on it in ~3 s (on SIGTERM it
+        # keeps waiting, and the group took the full 30 s here before SIGKILL).
+        os.killpg(proc.pid, signal.SIGINT)  # the group this fixture started, by its id
         try:
             proc.wait(timeout=30)
         except subprocess.TimeoutExpired:
