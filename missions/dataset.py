@@ -556,15 +556,24 @@ def _ray(options: dict, groups: list[list[int]], workers: int, address: str | No
 
 def _pool(options: dict, groups: list[list[int]], workers: int
           ) -> Iterator[tuple[dict, bytes]]:
-    """Scene groups on a local process pool (spawned: no forked GL or thread state)."""
+    """Scene groups on a local process pool (spawned: no forked GL or thread state). The
+    workers die with the generator's process (even SIGKILLed), and a generator closed early
+    (an error, Ctrl-C) cancels the groups not started instead of rendering them first."""
     import concurrent.futures
     import multiprocessing
 
+    from missions.lifetime import die_with_parent
+
     ctx = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as ex:
+    ex = concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx,
+                                                initializer=die_with_parent,
+                                                initargs=(os.getpid(),))
+    try:
         futures = [ex.submit(render_group, options, g) for g in groups]
         for f in concurrent.futures.as_completed(futures):
             yield from f.result()
+    finally:
+        ex.shutdown(wait=True, cancel_futures=True)
 
 
 BACKENDS: tuple[str, ...] = ("auto", "ray", "pool", "serial")

@@ -72,6 +72,7 @@ import pydantic
 from numpy.typing import NDArray
 
 from missions.errors import MissionsError
+from missions.lifetime import death_signal
 from missions.recording_api import NullRecorder, Recorder, RunInfo
 from missions.sources.base import SensorSource, SourceTruth
 from perception.config import Options
@@ -678,20 +679,6 @@ class NoNetwork:
 
 
 # ============================================================================ the SITL
-def _death_signal() -> Any:
-    """A pre-exec function that makes the child get SIGTERM when its parent dies (Linux
-    ``prctl(PR_SET_PDEATHSIG)``), so a loop killed without cleanup leaves no vehicle behind
-    (its own session would keep it alive); None where that is not available. The libc call
-    is resolved here, in the parent: the child only calls it (no import after the fork)."""
-    try:
-        import ctypes
-
-        prctl = ctypes.CDLL("libc.so.6", use_errno=True).prctl
-    except (OSError, AttributeError):
-        return None
-    return lambda: prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
-
-
 class BuiltinSitl:
     """The built-in SITL vehicle as a ``pathfinder sitl`` child process in a session of its own.
 
@@ -717,7 +704,7 @@ class BuiltinSitl:
                "--instance", str(self.instance)]
         self._proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                       stderr=self._err, text=True, start_new_session=True,
-                                      preexec_fn=_death_signal())  # noqa: PLW1509 - see there
+                                      preexec_fn=death_signal())  # noqa: PLW1509 - see there
         deadline = time.monotonic() + timeout_s
         sel = selectors.DefaultSelector()
         sel.register(self._proc.stdout, selectors.EVENT_READ)

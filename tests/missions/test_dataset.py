@@ -295,3 +295,56 @@ def test_network_dataset_reads_the_generated_episodes(serial):
     assert np.isfinite(batch.position.numpy()).all()
     assert batch.packed is not None
     ds.close()
+
+
+def _children(pid: int) -> set[int]:
+    """Live processes whose parent is ``pid`` (from /proc)."""
+    kids = set()
+    for status in Path("/proc").glob("[0-9]*/status"):
+        try:
+            fields = dict(line.split(":\t", 1) for line in status.read_text().splitlines()
+                          if ":\t" in line)
+        except OSError:
+            continue
+        if fields.get("PPid", "").strip() == str(pid) and \
+                not fields.get("State", "").startswith("Z"):
+            kids.add(int(status.parent.name))
+    return kids
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/status").read_text().split("State:\t", 1)[1][0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_pool_workers_die_with_a_killed_generator(config, tmp_path):
+    # one scene group of 40 episodes: a worker alone would render for a minute after the kill
+    long_group = tmp_path / "long.toml"
+    long_group.write_text(config.read_text().replace("episodes_per_scene = 3",
+                                                     "episodes_per_scene = 40"))
+    out = tmp_path / "orphans"
+    cmd = [PYTHON, "-m", "missions.cli.main", "dataset", "generate", "--episodes", "40",
+           "--out", str(out), "--config", str(long_group), "--no-progress",
+           "--backend", "pool", "--workers", "2"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    kids: set[int] = set()
+    while time.monotonic() < deadline and proc.poll() is None and not kids:
+        kids = _children(proc.pid)
+        time.sleep(0.05)
+    time.sleep(3.0)  # the worker is rendering by now
+    assert proc.poll() is None and kids, proc.stderr.read().decode()[-2000:]
+    kids |= _children(proc.pid)
+    proc.send_signal(signal.SIGKILL)  # no clean-up runs in the parent
+    proc.wait()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(_alive(k) for k in kids):
+        time.sleep(0.1)
+    left = [k for k in kids if _alive(k)]
+    for k in left:
+        os.kill(k, signal.SIGKILL)
+    assert not left, f"pool processes outlived the generator: {left}"
