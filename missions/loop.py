@@ -210,6 +210,7 @@ class ClosedLoop:
         self._odometry_sent = 0
         self._frames = 0
         self._skipped = 0
+        self._planned: int | None = None  # the step prefetched for the next iteration
         self._lags: list[float] = []
         self._busy_s = 0.0
         self._cost: dict[bool, list[float]] = {True: [], False: []}  # estimation step or not
@@ -298,7 +299,7 @@ class ClosedLoop:
         while not self.pilot.done:
             if stop.is_set():
                 raise KeyboardInterrupt
-            k = self._next_index(k)
+            k = self._advance(k)
             state = self._process(k)
             t_flight0 = self._t_flight0
             if t_flight0 is None and self._t_last >= o.ground_s:
@@ -323,6 +324,7 @@ class ClosedLoop:
         o, src = self.options, self.source
         started, cpu0 = time.monotonic(), time.process_time()
         step = src.read(k, self.pipeline.is_estimation_time(src.time_of(k)), o.read_timeout_s)
+        self._prefetch(k, float(step.packet.t))
         true_pose = step.truth.world_from_body if step.truth is not None else None
         out = self.pipeline.step(step.packet, true_pose)
         # The work of the step, not the time the read waited for the step's telemetry (a
@@ -345,6 +347,27 @@ class ClosedLoop:
         self._after_step(step, out, state)
         return state
 
+    def _prefetch(self, k: int, t: float) -> None:
+        """Let a source that can (the simulator) render the step after ``k`` while perception
+        works on ``k``; that step is then the loop's next (decided now, with the pacing
+        figures of now: a stride change or a lag jump takes effect one step later)."""
+        prefetch = getattr(self.source, "prefetch", None)
+        self._planned = None
+        if prefetch is None:
+            return
+        nxt = self._next_index(k)
+        end = getattr(self.source, "final_index", None)
+        if end is not None and nxt > int(end):
+            return
+        self._planned = nxt
+        prefetch(nxt, self.pipeline.is_estimation_time(self.source.time_of(nxt), after=t),
+                 self.options.read_timeout_s)
+
+    def _advance(self, k: int) -> int:
+        """The next camera step: the prefetched one, else the pacing rules' choice."""
+        planned, self._planned = self._planned, None
+        return self._next_index(k) if planned is None or planned <= k else planned
+
     def _catch_up(self, k: int) -> None:
         """After the landing: the camera steps up to it that the loop has not processed yet
         (it ran behind), with the same frame rules, so the estimates cover the whole flight;
@@ -358,7 +381,7 @@ class ClosedLoop:
                                       "processing the camera steps up to it")
         self._caught_up_s = behind
         while True:
-            k = self._next_index(k)
+            k = self._advance(k)
             if k > end:
                 break
             state = self._process(k)

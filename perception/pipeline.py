@@ -187,13 +187,18 @@ class PerceptionPipeline:
         """Run-clock time of the next estimation step (None: the next packet is one)."""
         return self._next_estimation
 
-    def is_estimation_time(self, t: float) -> bool:
-        """Whether a packet at ``t`` would be an estimation step (the first packet is one)."""
-        return self._next_estimation is None or t >= self._next_estimation - 1e-6
+    def is_estimation_time(self, t: float, after: float | None = None) -> bool:
+        """Whether a packet at ``t`` would be an estimation step (the first packet is one);
+        with ``after``: once the packet at that time (before ``t``) has been stepped."""
+        nxt = self._next_estimation
+        if after is not None and (nxt is None or after >= nxt - 1e-6):
+            rate = self.options.estimation_rate_hz
+            nxt = (np.floor((after + 1e-6) * rate) + 1.0) / rate
+        return nxt is None or t >= nxt - 1e-6
 
     def _advance_schedule(self, t: float) -> None:
         rate = self.options.estimation_rate_hz
-        self._next_estimation = (np.floor((t + 1e-6) * rate) + 1.0) / rate
+        self._next_estimation = float((np.floor((t + 1e-6) * rate) + 1.0) / rate)
 
     # ------------------------------------------------------------------ one step
     def step(self, packet: SensorPacket, true_pose: F64 | None = None) -> PipelineStep:

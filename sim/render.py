@@ -39,6 +39,7 @@ import contextlib
 import importlib
 import math
 import os
+import threading
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, Self
@@ -413,6 +414,23 @@ class Visibility:
 #: deleted, which kills every other live context. Their GL objects go when the process ends.
 _OFFSCREEN: dict[tuple[int, int], Any] = {}
 
+#: Any thread may render (the closed loop renders its next frame on a thread of its own while
+#: perception runs): one GL call sequence at a time, and each leaves no context current, since
+#: an EGL context current in one thread cannot be made current in another.
+_GL_LOCK = threading.RLock()
+
+
+def _release_context(renderer: Any) -> None:
+    """Make the renderer's EGL context current in no thread (pyrender's EGL platform leaves
+    it current and has no way to undo that); a no-op for other platforms."""
+    platform = getattr(renderer, "_platform", None)
+    display = getattr(platform, "_egl_display", None)
+    if display is None:
+        return
+    from OpenGL.EGL import EGL_NO_CONTEXT, EGL_NO_SURFACE, eglMakeCurrent
+
+    eglMakeCurrent(display, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT)
+
 
 def _offscreen(pyrender: Any, width: int, height: int) -> Any:
     key = (width, height)
@@ -420,6 +438,7 @@ def _offscreen(pyrender: Any, width: int, height: int) -> Any:
         try:
             renderer = pyrender.OffscreenRenderer(width, height)
             renderer._renderer._read_main_framebuffer = _Reader(renderer._renderer)
+            _release_context(renderer)
             _OFFSCREEN[key] = renderer
         except Exception as err:  # noqa: BLE001 -- EGL device/context failures surface here
             raise RenderError(f"cannot create a headless EGL renderer ({err}); install the "
@@ -501,7 +520,14 @@ class SceneRenderer:
     def render_ids(self, camera: PinholeCamera, world_from_camera: F64,
                    person_mesh: Any | None = None, depth: bool = True
                    ) -> tuple[NDArray[np.int32], F32 | None]:
-        """Raw GL pass: (ids, GL z-depth or None) for an OpenCV ``world_from_camera`` pose."""
+        """Raw GL pass: (ids, GL z-depth or None) for an OpenCV ``world_from_camera`` pose.
+        Thread-safe (one GL pass at a time in the process)."""
+        with _GL_LOCK:
+            return self._render_ids(camera, world_from_camera, person_mesh, depth)
+
+    def _render_ids(self, camera: PinholeCamera, world_from_camera: F64,
+                    person_mesh: Any | None, depth: bool
+                    ) -> tuple[NDArray[np.int32], F32 | None]:
         view = self._view(camera.width, camera.height)
         pr = self._pr
         cam = view.camera.camera
@@ -522,6 +548,8 @@ class SceneRenderer:
         except Exception as err:  # noqa: BLE001 -- any GL/EGL failure becomes a RenderError
             raise RenderError(f"off-screen rendering failed ({err}); check the EGL driver "
                               f"(Debian packages {EGL_PACKAGES})") from None
+        finally:
+            _release_context(view.renderer)
         return ids, gl_depth
 
     def visibility(self, camera: PinholeCamera, world_from_camera: F64,

@@ -20,6 +20,13 @@ rendered from extrapolated poses (the loop is then one telemetry period behind t
 light transport, no colour camera): the stereo pair of a hidden person's room is the same to
 VIO, and the colour frame is only read at the estimation rate.
 
+``prefetch(k, full)`` renders step k on the source's render thread while the caller works on
+the step before (the closed loop runs perception on step k-1 meanwhile); ``read(k, full)``
+then takes that frame. The render kernels and the GL pass release the GIL, so the two
+overlap on two cores (measured with ``pathfinder bench fly``). A prefetch that the read
+does not ask for is waited for and dropped (rendering is deterministic per step, so
+nothing else changes); the IMU samples are always collected by ``read``.
+
 Cameras on the ground: the autopilot reports the body (IMU) at floor level when landed, so
 the cameras are mounted ``camera_height_m`` above the body origin (default 0.1 m, a small
 quadrotor's camera height), so they do not sit in the floor before take-off.
@@ -28,9 +35,11 @@ quadrotor's camera height), so they do not sit in the floor before take-off.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -45,6 +54,7 @@ from perception.types import ImuSample, SensorPacket, StereoFrame
 from sim.trajectory import BodyState, InterpolatedPoseSource, StaticPose, facing_yaw
 
 F64 = NDArray[np.float64]
+log = logging.getLogger(__name__)
 
 
 class SimSourceOptions(Options):
@@ -133,6 +143,9 @@ class SimSource:
         #: Wall seconds the last :meth:`read` waited for its step's telemetry (idle time, not
         #: rendering: a caller that paces itself by the cost of a step leaves it out).
         self.last_wait_s = 0.0
+        self._render_thread: ThreadPoolExecutor | None = None
+        self._prefetched: tuple[int, bool, Future] | None = None
+        self._closing = False
         if o.warm_up:
             self.warm_up()
 
@@ -201,18 +214,71 @@ class SimSource:
         k = math.floor(t * rate + 1e-9)
         return k if self.time_of(k) <= t + 1e-9 else k - 1
 
+    def prefetch(self, index: int, full: bool = True, timeout_s: float = 10.0) -> None:
+        """Start rendering camera step ``index`` on the render thread (as :meth:`read` would
+        with these arguments); the next :meth:`read` of it takes the frame."""
+        if not self._started:
+            raise MissionsError("sim source: prefetch before start()")
+        index = int(index)
+        if self._last_index is not None and index <= self._last_index:
+            return  # already read: nothing to prepare
+        self._drop_prefetch()
+        if self._render_thread is None:
+            self._render_thread = ThreadPoolExecutor(1, thread_name_prefix="sim-render")
+        self._prefetched = (index, bool(full),
+                            self._render_thread.submit(self._render, index, bool(full),
+                                                       timeout_s))
+
     def read(self, index: int, full: bool = True, timeout_s: float = 10.0) -> SourceStep:
-        """Render camera step ``index`` with the IMU samples since the last read step."""
+        """Render camera step ``index`` (or take its prefetched frame) with the IMU samples
+        since the last read step."""
         if not self._started:
             raise MissionsError("sim source: read before start()")
         index = int(index)
         if self._last_index is not None and index <= self._last_index:
             raise MissionsError(f"sim source: step {index} was asked after step "
                                 f"{self._last_index}: steps are read in increasing order")
+        pre = self._prefetched
+        if pre is not None and pre[0] == index and pre[1] == bool(full):
+            self._prefetched = None
+            began = time.monotonic()
+            packet, truth, telemetry_wait = pre[2].result()
+            # idle: waiting for the telemetry, not for rendering (the render thread may have
+            # waited for it before the read began)
+            self.last_wait_s = min(time.monotonic() - began, telemetry_wait)
+        else:
+            self._drop_prefetch()
+            packet, truth, self.last_wait_s = self._render(index, bool(full), timeout_s)
+        t = self.time_of(index)
+        prev = self.time_of(index - 1) if self._last_index is None else \
+            self.time_of(self._last_index)
+        skipped = 0 if self._last_index is None else index - self._last_index - 1
+        self._last_index = index
+        with self._imu_lock:
+            keep = [s for s in self._imu if s[0] > prev]
+            imu = tuple(ImuSample(s[0], s[1], s[2]) for s in keep if s[0] <= t + 1e-9)
+            self._imu = [s for s in keep if s[0] > t + 1e-9]
+        return SourceStep(index, dataclasses.replace(packet, imu=imu), truth, skipped)
+
+    def _drop_prefetch(self) -> None:
+        """Wait for a prefetch nobody asked for and forget it (its errors too)."""
+        pre, self._prefetched = self._prefetched, None
+        if pre is not None:
+            try:
+                pre[2].result()
+            except Exception as err:  # noqa: BLE001 - a frame nobody reads; a read of it
+                log.debug("dropped prefetch of step %d: %s", pre[0], err)  # re-raises
+
+    def _render(self, index: int, full: bool, timeout_s: float
+                ) -> tuple[SensorPacket, SourceTruth, float]:
+        """Wait for step ``index``'s telemetry, then render it: (packet without IMU, truth,
+        seconds waited for the telemetry)."""
         began = time.monotonic()
         deadline = began + timeout_s
         with self._cond:
             while self.latest_index() < index:
+                if self._closing:
+                    raise MissionsError(f"sim source: closed before step {index}'s telemetry")
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise MissionsError(
@@ -220,24 +286,16 @@ class SimSource:
                         f"(run clock) within {timeout_s:g} s; last pose at "
                         f"{self._poses.last_t:.3f} s, last IMU at {self._last_imu_t:.3f} s")
                 self._cond.wait(min(left, 0.05))
-        self.last_wait_s = time.monotonic() - began
-        t = self.time_of(index)
-        prev = self.time_of(index - 1) if self._last_index is None else \
-            self.time_of(self._last_index)
-        skipped = 0 if self._last_index is None else index - self._last_index - 1
-        self._last_index = index
+        waited = time.monotonic() - began
         if full or self.sim_rig.sensor_options.stereo.rolling_shutter_row_s > 0:
             packet, ft = self.sim_rig.packet(index, stereo=True, with_person=full)
-            truth = SourceTruth(t, ft.world_from_body, ft.person_position, ft.person_velocity)
+            truth = SourceTruth(self.time_of(index), ft.world_from_body, ft.person_position,
+                                ft.person_velocity)
             if not full:
                 packet = dataclasses.replace(packet, color=None)
         else:
             packet, truth = self._stereo_only(index)
-        with self._imu_lock:
-            keep = [s for s in self._imu if s[0] > prev]
-            imu = tuple(ImuSample(s[0], s[1], s[2]) for s in keep if s[0] <= t + 1e-9)
-            self._imu = [s for s in keep if s[0] > t + 1e-9]
-        return SourceStep(index, dataclasses.replace(packet, imu=imu), truth, skipped)
+        return packet, truth, waited
 
     def _stereo_only(self, index: int) -> tuple[Any, SourceTruth]:
         """A VIO-only step: the empty room's stereo pair and no colour frame.
@@ -269,9 +327,16 @@ class SimSource:
                                    np.asarray(person.velocity, float))
 
     def close(self) -> None:
-        """Unsubscribe and release the renderer (idempotent)."""
+        """Unsubscribe, stop the render thread and release the renderer (idempotent)."""
         for s in self._subs:
             s.cancel()
         self._subs = []
+        with self._cond:  # a prefetch still waiting for telemetry gives up
+            self._closing = True
+            self._cond.notify_all()
+        self._drop_prefetch()
+        if self._render_thread is not None:
+            self._render_thread.shutdown(wait=True)
+            self._render_thread = None
         if self.sim_rig is not None:
             self.sim_rig.close()

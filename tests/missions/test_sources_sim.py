@@ -156,3 +156,27 @@ def test_complete_steps_only_and_in_order(flying):
     with pytest.raises(MissionsError, match="no telemetry"):
         source.read(step.index + 10**6, timeout_s=0.2)
     assert math.isfinite(source.clock_offset_s)
+
+
+def test_a_prefetched_step_is_the_step_a_read_renders(flying):
+    _, _, source, _, _ = flying
+    k = source.latest_index() + 1
+    source.prefetch(k, full=True)
+    pre = source.read(k, full=True)  # takes the render thread's frame
+    assert pre.index == k and pre.packet.color is not None and pre.packet.imu
+    packet, truth = source.sim_rig.packet(k, stereo=True, with_person=True)
+    assert np.array_equal(pre.packet.stereo.left, packet.stereo.left)
+    assert np.array_equal(pre.packet.color.image, packet.color.image)
+    assert np.allclose(pre.truth.world_from_body, truth.world_from_body)
+    # a prefetch the read does not ask for (another step, or stereo only) is dropped: the
+    # read renders what it asked for
+    source.prefetch(k + 2, full=False)
+    other = source.read(k + 1, full=True)
+    assert other.index == k + 1 and other.packet.color is not None
+    source.prefetch(k + 3, full=False)
+    full = source.read(k + 3, full=True)
+    assert full.packet.color is not None and full.skipped == 1
+    # IMU continuity across prefetched reads: each sample once, in order
+    t = np.array([s.t for s in pre.packet.imu + other.packet.imu + full.packet.imu])
+    assert np.all(np.diff(t) > 0)
+    assert t[-1] <= full.packet.t + 1e-9

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -113,6 +114,24 @@ def test_a_late_packet_is_still_an_estimation_step(sim, estimator):
     _, steps = run(rig, keep, estimator, o, truth=True)
     times = [round(s.t, 6) for s in steps if s.estimation]
     assert times == [0.0, 0.55, 1.0, 1.5]
+
+
+def test_the_schedule_predicts_the_next_step_before_the_current_one_ran(sim, estimator):
+    """``is_estimation_time(t, after=t_now)`` -- asked before the packet at ``t_now`` is
+    stepped (the loop prefetches the next frame then) -- is what ``is_estimation_time(t)``
+    says once it has been; with gaps in the packets too."""
+    rig, packets = sim
+    o = PipelineOptions.model_validate({**ORACLE, "pose_source": "truth"})
+    pipe = PerceptionPipeline(rig.rig, estimator, o,
+                              initial_pose=packets[0][1].world_from_body)
+    keep = [p for k, p in enumerate(packets) if k not in (9, 10, 11, 19)]
+    predicted, actual = [], []
+    for (p, tr), (q, _) in itertools.pairwise(keep):
+        predicted.append(pipe.is_estimation_time(q.t, after=p.t))
+        pipe.step(p, tr.world_from_body)
+        actual.append(pipe.is_estimation_time(q.t))
+    assert predicted == actual
+    assert sum(actual) == 3  # 0.6 s (after the gap), 1.0 s, 1.5 s
 
 
 def test_pipeline_is_deterministic(sim, estimator):

@@ -109,6 +109,24 @@ def test_ids_and_depth_match_a_brute_force_ray_cast(renderer, pose):
     np.testing.assert_allclose(gl_depth[hit], vis.depth[hit], atol=2e-3)
 
 
+def test_any_thread_renders_after_another_did(renderer):
+    """EGL binds a context to the thread that made it current: a render on a second thread
+    (the closed loop's render thread) after one on this thread, and concurrent ones, must
+    still work and give the same pixels."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    camera = PinholeCamera.from_fov(97, 61, 69, 42)
+    pose = look_at([2.0, 0.6, 1.4], [2.2, 5.0, 1.5])
+    here = renderer.render_ids(camera, pose)[0]
+    with ThreadPoolExecutor(2) as pool:
+        there = [f.result()[0] for f in
+                 [pool.submit(renderer.render_ids, camera, pose) for _ in range(6)]]
+    again = renderer.render_ids(camera, pose)[0]
+    assert (here >= 0).mean() > 0.5
+    for ids in [*there, again]:
+        np.testing.assert_array_equal(ids, here)
+
+
 def test_wall_coordinates_and_plane_masks(renderer):
     camera = PinholeCamera.from_fov(81, 61, 69, 42)
     pose = look_at([1.7, 1.0, 1.5], [1.7, 5.0, 1.5])  # facing the split north wall
