@@ -41,16 +41,44 @@ def so3_log(R: ArrayLike) -> F64:
 
 
 def quat_to_rot(q_wxyz: ArrayLike) -> F64:
-    """Rotation matrix of a scalar-first unit quaternion."""
-    w, x, y, z = np.asarray(q_wxyz, dtype=float)
-    return Rotation.from_quat([x, y, z, w]).as_matrix()
+    """Rotation matrix of a scalar-first quaternion (normalised first)."""
+    w, x, y, z = (float(c) for c in np.asarray(q_wxyz, dtype=float).reshape(4))
+    n = w * w + x * x + y * y + z * z
+    if not n > 0.0:
+        raise ValueError(f"quaternion {[w, x, y, z]} has no direction")
+    s = 2.0 / n
+    # the closed form, in scalars: scipy's Rotation costs ~20 us per call here, and the
+    # telemetry (30-50 Hz) and the recorder convert on every sample
+    return np.array([
+        [1.0 - s * (y * y + z * z), s * (x * y - w * z), s * (x * z + w * y)],
+        [s * (x * y + w * z), 1.0 - s * (x * x + z * z), s * (y * z - w * x)],
+        [s * (x * z - w * y), s * (y * z + w * x), 1.0 - s * (x * x + y * y)]])
 
 
 def rot_to_quat(R: ArrayLike) -> F64:
-    """Scalar-first unit quaternion (w >= 0) of a rotation matrix."""
-    x, y, z, w = Rotation.from_matrix(np.asarray(R, dtype=float)).as_quat()
-    q = np.array([w, x, y, z])
-    return q if w >= 0 else -q
+    """Scalar-first unit quaternion (w >= 0) of a rotation matrix.
+
+    Shepperd's method (the largest of the four squared components decides which formula is
+    well conditioned), in scalars: scipy's ``Rotation.from_matrix`` costs ~95 us per call
+    here, and the telemetry and the recorder convert every pose sample."""
+    m = np.asarray(R, dtype=float).reshape(3, 3).tolist()
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m
+    tr = m00 + m11 + m22
+    if tr >= max(m00, m11, m22):
+        r = (1.0 + tr) ** 0.5
+        q = [0.5 * r, (m21 - m12) / (2 * r), (m02 - m20) / (2 * r), (m10 - m01) / (2 * r)]
+    elif m00 >= m11 and m00 >= m22:
+        r = max(1.0 + m00 - m11 - m22, 1e-300) ** 0.5
+        q = [(m21 - m12) / (2 * r), 0.5 * r, (m01 + m10) / (2 * r), (m02 + m20) / (2 * r)]
+    elif m11 >= m22:
+        r = max(1.0 - m00 + m11 - m22, 1e-300) ** 0.5
+        q = [(m02 - m20) / (2 * r), (m01 + m10) / (2 * r), 0.5 * r, (m12 + m21) / (2 * r)]
+    else:
+        r = max(1.0 - m00 - m11 + m22, 1e-300) ** 0.5
+        q = [(m10 - m01) / (2 * r), (m02 + m20) / (2 * r), (m12 + m21) / (2 * r), 0.5 * r]
+    out = np.array(q)
+    out /= np.linalg.norm(out)
+    return out if out[0] >= 0 else -out
 
 
 def se3(R: ArrayLike | None = None, t: ArrayLike | None = None) -> F64:

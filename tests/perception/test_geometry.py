@@ -28,6 +28,27 @@ def test_quaternion_scalar_first():
     np.testing.assert_allclose(g.quat_to_rot(q), g.so3_exp([0, 0, np.pi / 2]), atol=1e-12)
 
 
+@pytest.mark.parametrize("which", ["random", "half_turns"])
+def test_closed_form_quaternions_agree_with_scipy(which):
+    """Shepperd's method (every branch: the half turns about x, y, z select the others) and
+    the closed-form matrix against scipy's Rotation, with the w >= 0 convention."""
+    if which == "random":
+        rots = Rotation.random(500, random_state=3)
+    else:
+        rots = Rotation.from_rotvec(np.pi * np.array(
+            [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0] / np.sqrt(2), [0, 0, 0]]))
+    for R in rots:
+        x, y, z, w = R.as_quat()
+        ref = np.array([w, x, y, z]) * (1 if w >= 0 else -1)
+        q = g.rot_to_quat(R.as_matrix())
+        assert q[0] >= 0
+        sign = 1 if abs(ref[0]) > 1e-12 else np.sign(q @ ref)  # w = 0: q and -q both valid
+        np.testing.assert_allclose(q, sign * ref, atol=1e-12)
+        np.testing.assert_allclose(g.quat_to_rot(2.0 * q), R.as_matrix(), atol=1e-12)
+    with pytest.raises(ValueError, match="no direction"):
+        g.quat_to_rot([0, 0, 0, 0])
+
+
 def test_forward_camera_looks_along_body_x():
     # The optical axis (z) of a forward camera is the body's x axis; image right is body -y.
     np.testing.assert_allclose(g.BODY_FROM_OPTICAL_ROT @ [0, 0, 1], [1, 0, 0])
