@@ -372,7 +372,7 @@ class ClosedLoop:
         """After the landing: the camera steps up to it that the loop has not processed yet
         (it ran behind), with the same frame rules, so the estimates cover the whole flight;
         the pilot is done and steers nothing."""
-        end = self.source.latest_index()
+        end = self._last_step_before_done()
         behind = self.source.time_of(end) - self._t_last if end > k else 0.0
         if behind <= 0.0:
             return
@@ -388,6 +388,21 @@ class ClosedLoop:
             self._show(state)
             if getattr(self.source, "exhausted", False):
                 break
+
+    def _last_step_before_done(self, wait_s: float = 0.5) -> int:
+        """The newest camera step the source has, once it has the step at the moment the
+        pilot was done (the telemetry of that moment arrives a period later, ~33 ms: without
+        the wait an estimation step just before the touch-down could be missed); the wait
+        is bounded, for sources whose clock is not the vehicle's."""
+        src = self.source
+        offset = float(getattr(src, "clock_offset_s", math.nan))
+        if self._t_done is None or not math.isfinite(offset):
+            return src.latest_index()
+        want = math.floor((self._t_done - offset) * src.info.rate_hz + 1e-9)
+        deadline = time.monotonic() + wait_s
+        while src.latest_index() < want and time.monotonic() < deadline:
+            time.sleep(0.01)
+        return src.latest_index()
 
     def _land(self, why: str = "after the interruption") -> None:
         """Land the vehicle (if it flies), tolerating a second failure; the event says where

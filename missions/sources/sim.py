@@ -242,13 +242,15 @@ class SimSource:
         if pre is not None and pre[0] == index and pre[1] == bool(full):
             self._prefetched = None
             began = time.monotonic()
-            packet, truth, telemetry_wait = pre[2].result()
-            # idle: waiting for the telemetry, not for rendering (the render thread may have
-            # waited for it before the read began)
-            self.last_wait_s = min(time.monotonic() - began, telemetry_wait)
+            packet, truth, ready_at = pre[2].result()
+            # idle: the part of this wait before the step's telemetry had arrived (the render
+            # thread may have waited for it before the read began), not the rendering after
+            self.last_wait_s = min(max(ready_at - began, 0.0), time.monotonic() - began)
         else:
             self._drop_prefetch()
-            packet, truth, self.last_wait_s = self._render(index, bool(full), timeout_s)
+            began = time.monotonic()
+            packet, truth, ready_at = self._render(index, bool(full), timeout_s)
+            self.last_wait_s = ready_at - began
         t = self.time_of(index)
         prev = self.time_of(index - 1) if self._last_index is None else \
             self.time_of(self._last_index)
@@ -272,7 +274,7 @@ class SimSource:
     def _render(self, index: int, full: bool, timeout_s: float
                 ) -> tuple[SensorPacket, SourceTruth, float]:
         """Wait for step ``index``'s telemetry, then render it: (packet without IMU, truth,
-        seconds waited for the telemetry)."""
+        the monotonic time the telemetry was complete)."""
         began = time.monotonic()
         deadline = began + timeout_s
         with self._cond:
@@ -286,7 +288,7 @@ class SimSource:
                         f"(run clock) within {timeout_s:g} s; last pose at "
                         f"{self._poses.last_t:.3f} s, last IMU at {self._last_imu_t:.3f} s")
                 self._cond.wait(min(left, 0.05))
-        waited = time.monotonic() - began
+        ready_at = time.monotonic()
         if full or self.sim_rig.sensor_options.stereo.rolling_shutter_row_s > 0:
             packet, ft = self.sim_rig.packet(index, stereo=True, with_person=full)
             truth = SourceTruth(self.time_of(index), ft.world_from_body, ft.person_position,
@@ -295,7 +297,7 @@ class SimSource:
                 packet = dataclasses.replace(packet, color=None)
         else:
             packet, truth = self._stereo_only(index)
-        return packet, truth, waited
+        return packet, truth, ready_at
 
     def _stereo_only(self, index: int) -> tuple[Any, SourceTruth]:
         """A VIO-only step: the empty room's stereo pair and no colour frame.

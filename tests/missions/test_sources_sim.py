@@ -180,3 +180,13 @@ def test_a_prefetched_step_is_the_step_a_read_renders(flying):
     t = np.array([s.t for s in pre.packet.imu + other.packet.imu + full.packet.imu])
     assert np.all(np.diff(t) > 0)
     assert t[-1] <= full.packet.t + 1e-9
+    # the idle time a read reports is its wait for the telemetry, not for the rendering
+    ahead = source.latest_index() + 4
+    source.prefetch(ahead, full=False)
+    source.read(ahead, full=False)
+    assert source.last_wait_s > 0.05  # three or more periods (25 ms at 2x) to wait
+    while source.latest_index() < ahead + 1:
+        threading.Event().wait(0.01)
+    source.prefetch(ahead + 1, full=True)
+    source.read(ahead + 1, full=True)  # complete before the prefetch began: no idle time
+    assert source.last_wait_s < 0.005
