@@ -132,6 +132,12 @@ class MissionController:
         self._error: BaseException | None = None
         self._done = threading.Event()
 
+    @property
+    def done(self) -> bool:
+        """The monitor has seen the mission finished and, for a mission that lands, the
+        vehicle on the ground (its ``landed`` event is out), or it stopped on an error."""
+        return self._done.is_set()
+
     # ------------------------------------------------------------------ the plan
     @property
     def mission(self) -> Mission:

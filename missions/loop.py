@@ -355,18 +355,14 @@ class ClosedLoop:
         self._planned = None
         if prefetch is None:
             return
-        nxt = self._next_index(k)
-        end = getattr(self.source, "final_index", None)
-        if end is not None and nxt > int(end):
-            return
-        self._planned = nxt
+        self._planned = nxt = self._next_index(k)
         prefetch(nxt, self.pipeline.is_estimation_time(self.source.time_of(nxt), after=t),
                  self.options.read_timeout_s)
 
     def _advance(self, k: int) -> int:
         """The next camera step: the prefetched one, else the pacing rules' choice."""
         planned, self._planned = self._planned, None
-        return self._next_index(k) if planned is None or planned <= k else planned
+        return self._next_index(k) if planned is None else planned
 
     def _catch_up(self, k: int) -> None:
         """After the landing: the camera steps up to it that the loop has not processed yet
@@ -389,18 +385,15 @@ class ClosedLoop:
             if getattr(self.source, "exhausted", False):
                 break
 
-    def _last_step_before_done(self, wait_s: float = 0.5, margin_s: float = 0.1) -> int:
-        """The newest camera step the source has, once it has the step ``margin_s`` after
-        the moment the pilot was done. The telemetry of that moment arrives a period later
-        (~33 ms), and under load the landing is reported a little after the pilot saw it:
-        without the wait and the margin, an estimation step just before the touch-down was
-        missed (twice in full-suite CI runs). The wait is bounded, for sources whose clock
-        is not the vehicle's."""
+    def _last_step_before_done(self, wait_s: float = 0.5) -> int:
+        """The newest camera step the source has, once it has the step at the moment the
+        pilot was done (the telemetry of that moment arrives a period later, ~33 ms); the
+        wait is bounded, for sources whose clock is not the vehicle's."""
         src = self.source
         offset = float(getattr(src, "clock_offset_s", math.nan))
         if self._t_done is None or not math.isfinite(offset):
             return src.latest_index()
-        want = math.floor((self._t_done - offset + margin_s) * src.info.rate_hz + 1e-9)
+        want = math.floor((self._t_done - offset) * src.info.rate_hz + 1e-9)
         deadline = time.monotonic() + wait_s
         while src.latest_index() < want and time.monotonic() < deadline:
             time.sleep(0.01)

@@ -179,8 +179,13 @@ class MissionPilot:
     @property
     def done(self) -> bool:
         """The mission is finished and the vehicle is on the ground again (after flying: a
-        vehicle still reporting the previous mission finished is not done with this one)."""
-        if not (self._started and self._in_air_seen and self.controller.report.finished):
+        vehicle still reporting the previous mission finished is not done with this one),
+        as the controller has reported it: its ``landed`` event comes from its monitor's
+        poll, so a loop that ended on the telemetry alone stopped before that event (by up
+        to a poll period, 0.2 s of vehicle time at 4x) and its estimates missed the steps
+        between."""
+        if not (self._started and self._in_air_seen and self.controller.report.finished
+                and self.controller.done):
             return False
         s = self.vehicle.latest()
         return s is not None and not s.in_air

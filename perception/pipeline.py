@@ -192,13 +192,16 @@ class PerceptionPipeline:
         with ``after``: once the packet at that time (before ``t``) has been stepped."""
         nxt = self._next_estimation
         if after is not None and (nxt is None or after >= nxt - 1e-6):
-            rate = self.options.estimation_rate_hz
-            nxt = (np.floor((after + 1e-6) * rate) + 1.0) / rate
+            nxt = self._estimation_after(after)
         return nxt is None or t >= nxt - 1e-6
 
-    def _advance_schedule(self, t: float) -> None:
+    def _estimation_after(self, t: float) -> float:
+        """The estimation time that follows an estimation step at ``t``."""
         rate = self.options.estimation_rate_hz
-        self._next_estimation = float((np.floor((t + 1e-6) * rate) + 1.0) / rate)
+        return float((np.floor((t + 1e-6) * rate) + 1.0) / rate)
+
+    def _advance_schedule(self, t: float) -> None:
+        self._next_estimation = self._estimation_after(t)
 
     # ------------------------------------------------------------------ one step
     def step(self, packet: SensorPacket, true_pose: F64 | None = None) -> PipelineStep:
