@@ -12,6 +12,7 @@ import os
 import random
 import socket
 import tempfile
+from typing import Any
 
 import numpy as np
 import pytest
@@ -39,11 +40,13 @@ def _port_free(port: int) -> bool:
     return True
 
 
-#: Instances these tests draw from: 11-39. Their ports (14551-14579, 14591-14619,
-#: 18581-18609) never meet another instance's in the range, PX4's default instance 0, the
-#: ground-station port 14550, or the SITL tests' instances 130-199.
-FIRST, LAST = 11, 39
-_held: list = []
+#: Instances the flight and missions tests draw from: 11-49 but 40. Their ports (14551-14589,
+#: 14591-14629, 18581-18619) never meet another instance's in the range (no two are 40 apart:
+#: such a pair shares a port, 14540 + 40 = 14580), PX4's default instance 0 (40 would), the
+#: ground-station port 14550, or the SITL tests' instances 130-169.
+FIRST, LAST = 11, 49
+INSTANCES = [n for n in range(FIRST, LAST + 1) if n != 40]
+_held: dict[int, Any] = {}  # instance -> its open lock file
 
 
 def free_instance() -> int:
@@ -56,8 +59,8 @@ def free_instance() -> int:
     worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:]
     index = int(worker) if worker.isdigit() else 0
     count = max(1, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
-    span = max(1, (LAST - FIRST + 1) // count)
-    mine = list(range(FIRST + index * span, min(LAST + 1, FIRST + (index + 1) * span)))
+    span = max(1, len(INSTANCES) // count)
+    mine = INSTANCES[index * span:(index + 1) * span]
     random.shuffle(mine)
     for n in mine:
         path = os.path.join(tempfile.gettempdir(), f"pathfinder-flight-{n}.lock")
@@ -68,15 +71,18 @@ def free_instance() -> int:
             lock.close()
             continue
         if all(_port_free(base + n) for base in (14540, 14580, 18570)):
-            _held.append(lock)
+            _held[n] = lock
             return n
         lock.close()
-    raise RuntimeError(f"no free SITL instance in {FIRST}-{LAST}")
+    raise RuntimeError(f"no free SITL instance in {FIRST}-{LAST} (but 40)")
 
 
-def _release_all() -> None:
-    while _held:
-        _held.pop().close()
+def release_instance(n: int) -> None:
+    """Give instance ``n`` back (the others this process holds stay reserved: module-scoped
+    vehicles of other tests may still fly on them)."""
+    lock = _held.pop(n, None)
+    if lock is not None:
+        lock.close()
 
 
 @pytest.fixture
@@ -84,7 +90,7 @@ def instance():
     """A free SITL instance for one test (released afterwards)."""
     n = free_instance()
     yield n
-    _release_all()
+    release_instance(n)
 
 
 def target_mission(takeoff_and_land: bool) -> Mission:

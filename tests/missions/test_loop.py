@@ -25,8 +25,8 @@ from perception.nlos.normalise import Normalisation
 from perception.nlos.options import InferOptions, preset
 from perception.pipeline import PerceptionPipeline, PipelineOptions
 from sim.scenario import Scenario
+from tests.flight.conftest import free_instance
 
-INSTANCE = 62
 MISSION = """
 name = "short"
 cruise_speed = 1.0
@@ -78,8 +78,9 @@ class Log:
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-    sitl = SitlVehicle(SitlOptions(speed=2.0, instance=INSTANCE)).start()
-    vehicle = connect_vehicle(api_url(INSTANCE), "pymavlink", timeout=15.0)
+    instance = free_instance()
+    sitl = SitlVehicle(SitlOptions(speed=2.0, instance=instance)).start()
+    vehicle = connect_vehicle(api_url(instance), "pymavlink", timeout=15.0)
     vehicle.wait_ready(timeout=30.0)
     plan = tmp_path_factory.mktemp("mission") / "short.toml"
     plan.write_text(MISSION)

@@ -33,8 +33,7 @@ from perception.pipeline import PerceptionPipeline, PipelineOptions
 from perception.types import PersonEstimate
 from sim import crb
 from sim.scenario import Scenario
-
-INSTANCE = 63
+from tests.flight.conftest import free_instance
 
 
 @pytest.fixture(scope="module")
@@ -162,8 +161,9 @@ def test_flight_time_of_the_default_mission():
 
 
 def test_the_active_pilot_flies_the_planners_viewpoints_and_lands(setup):
-    sitl = SitlVehicle(SitlOptions(speed=2.0, instance=INSTANCE)).start()
-    vehicle = connect_vehicle(api_url(INSTANCE), "pymavlink", timeout=15.0)
+    instance = free_instance()
+    sitl = SitlVehicle(SitlOptions(speed=2.0, instance=instance)).start()
+    vehicle = connect_vehicle(api_url(instance), "pymavlink", timeout=15.0)
     try:
         vehicle.wait_ready(timeout=30.0)
         source = SimSource(Scenario.model_validate(SMALL), vehicle,

@@ -26,8 +26,8 @@ from missions.preflight import (
     read_param,
     run_preflight,
 )
+from tests.flight.conftest import free_instance
 
-INSTANCE, LOST = 67, 68
 #: Short waits (a parameter the SITL lacks costs param_timeout_s of wall time).
 FAST = PreflightOptions(param_timeout_s=1.0, rate_window_s=0.5, health_timeout_s=1.0,
                         link_timeout_s=3.0)
@@ -43,8 +43,9 @@ def mission(fence: Geofence = HALL) -> Mission:
 
 @pytest.fixture(scope="module")
 def vehicle():
-    sitl = SitlVehicle(SitlOptions(speed=4.0, instance=INSTANCE)).start()
-    v = connect_vehicle(api_url(INSTANCE), "pymavlink", timeout=15.0)
+    instance = free_instance()
+    sitl = SitlVehicle(SitlOptions(speed=4.0, instance=instance)).start()
+    v = connect_vehicle(api_url(instance), "pymavlink", timeout=15.0)
     try:
         v.wait_ready(timeout=30.0)
         yield sitl, v
@@ -144,8 +145,9 @@ def test_a_vehicle_that_ignores_breaches_is_refused(vehicle):
 
 
 def test_a_lost_link_is_refused_without_asking_more():
-    sitl = SitlVehicle(SitlOptions(speed=4.0, instance=LOST)).start()
-    v = connect_vehicle(api_url(LOST), "pymavlink", timeout=15.0,
+    lost = free_instance()
+    sitl = SitlVehicle(SitlOptions(speed=4.0, instance=lost)).start()
+    v = connect_vehicle(api_url(lost), "pymavlink", timeout=15.0,
                         options=VehicleOptions(link_timeout_s=1.0))
     try:
         v.wait_ready(timeout=30.0)

@@ -28,9 +28,9 @@ from missions.sources.realsense import (
 from perception.camera import PinholeCamera
 from perception.config import validate
 from perception.errors import ConfigError
+from tests.flight.conftest import free_instance
 
 W, H, FPS, FRAMES = 64, 48, 20.0, 12
-INSTANCE = 66
 
 
 def square_x(k: int) -> float:
@@ -141,8 +141,9 @@ def test_realtime_pacing_and_static_pose(video):
 
 
 def test_a_video_with_the_vehicles_imu_and_pose(video):
-    sitl = SitlVehicle(SitlOptions(speed=4.0, instance=INSTANCE)).start()
-    vehicle = connect_vehicle(api_url(INSTANCE), "pymavlink", timeout=15.0)
+    instance = free_instance()
+    sitl = SitlVehicle(SitlOptions(speed=4.0, instance=instance)).start()
+    vehicle = connect_vehicle(api_url(instance), "pymavlink", timeout=15.0)
     src = None
     try:
         vehicle.wait_ready(timeout=30.0)

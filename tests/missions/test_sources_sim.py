@@ -16,6 +16,7 @@ from missions.errors import MissionsError
 from missions.sources.base import SensorSource
 from missions.sources.sim import SimSource, SimSourceOptions
 from sim.scenario import Scenario
+from tests.flight.conftest import free_instance
 
 #: A small hall (the camera space, door wall at y = 3.5) and hidden room; coarse transport.
 #: Shared by the missions tests (imported from here).
@@ -37,14 +38,12 @@ SMALL = {
     "camera": {"color": {"width": 128, "height": 128}},
 }
 DOOR_WALL_Y = 3.5
-INSTANCE = 61
-#: xdist may run this module's tests on two workers, each with its own vehicle: own ports.
-WORKER_INSTANCE = {"master": 61, "gw0": 61, "gw1": 81, "gw2": 91}
 
 
 @pytest.fixture(scope="module")
-def flying(worker_id):
-    instance = WORKER_INSTANCE.get(worker_id, INSTANCE)
+def flying():
+    # xdist may run this module's tests on two workers, each with its own vehicle
+    instance = free_instance()
     sitl = SitlVehicle(SitlOptions(speed=2.0, instance=instance)).start()
     vehicle = connect_vehicle(api_url(instance), "pymavlink", timeout=15.0)
     source = None

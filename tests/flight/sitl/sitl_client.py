@@ -32,22 +32,25 @@ def _port_free(port: int) -> bool:
 
 
 def free_instance() -> int:
-    """A SITL instance in 130-199 whose ports are free now.
+    """A SITL instance in 130-169 whose ports are free now.
 
-    Instances 130-199 use ports (14670-14739, 14710-14779, 18700-18769) that no instance in
-    0-89, where the flight API tests draw theirs, ever uses; each pytest-xdist worker draws
-    from its own part of the range, so parallel workers never pick the same instance.
+    Instances 130-169 use ports (14670-14709, 14710-14749, 18700-18739) that no other
+    instance of the range, none in 0-89 (where the flight and missions tests take theirs)
+    and none of PX4's defaults use: the range is 40 wide, since instances 40 apart share a
+    port (14540 + 40 = 14580; 130-199 let a vehicle's API port be another worker's client
+    port). Each pytest-xdist worker draws from its own part of the range, so parallel
+    workers never pick the same instance.
     """
     worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:]
     index = int(worker) if worker.isdigit() else 0
     count = max(1, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
-    span = max(1, 70 // count)
+    span = max(1, 40 // count)
     candidates = list(range(130 + index * span, 130 + (index + 1) * span))
     random.shuffle(candidates)
     for n in candidates:
         if all(_port_free(base + n) for base in (14540, 14580, 18570)):
             return n
-    raise RuntimeError("no free SITL instance in 130-199")
+    raise RuntimeError("no free SITL instance in 130-169")
 
 
 class Client:
