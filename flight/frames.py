@@ -53,9 +53,15 @@ def frd_to_flu(v: ArrayLike) -> F64:
     return np.asarray(v, dtype=float) @ FRD_FROM_FLU.T
 
 
-def _quat_to_rot(q_wxyz: ArrayLike) -> F64:
-    w, x, y, z = np.asarray(q_wxyz, dtype=float)
-    return Rotation.from_quat([x, y, z, w]).as_matrix()
+def quat_to_rot(q_wxyz: ArrayLike) -> F64:
+    """Rotation matrix of a unit scalar-first quaternion, in closed form (~3 us; scipy's
+    ``Rotation`` ~30 us, on every telemetry sample). ``flight`` imports nothing of
+    ``perception``, whose ``geometry.quat_to_rot`` is the same formula (and normalises)."""
+    w, x, y, z = (float(c) for c in np.asarray(q_wxyz, dtype=float).reshape(4))
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def _rot_to_quat(R: ArrayLike) -> F64:

@@ -479,14 +479,14 @@ class MavlinkVehicle(Vehicle):
         self._hub.touch(t)
         if self._q_ned_frd is None:
             return
+        q_world_flu = frames.quat_ned_frd_to_world_flu(self._q_ned_frd)
         T = np.eye(4)
-        T[:3, :3] = frames.rot_ned_frd_to_world_flu(
-            Rotation.from_quat([*self._q_ned_frd[1:], self._q_ned_frd[0]]).as_matrix())
+        T[:3, :3] = frames.quat_to_rot(q_world_flu)
         T[:3, 3] = frames.ned_to_enu([m.x, m.y, m.z])
         self._hub.publish("state", VehicleState(
             t=t, world_from_body=T, velocity=frames.ned_to_enu([m.vx, m.vy, m.vz]),
             angular_velocity=frames.frd_to_flu(self._rates_frd),
-            q_world_flu=frames.quat_ned_frd_to_world_flu(self._q_ned_frd), armed=self._armed,
+            q_world_flu=q_world_flu, armed=self._armed,
             in_air=self._in_air, mode=self._mode, battery=self._battery, home=self.home()))
 
     def _on_highres_imu(self, m: Any) -> None:

@@ -34,7 +34,6 @@ from typing import Any
 import numpy as np
 from mavsdk import MavsdkError
 from numpy.typing import ArrayLike
-from scipy.spatial.transform import Rotation
 
 from flight import frames
 from flight.errors import LinkError, VehicleError
@@ -249,14 +248,14 @@ class MavsdkVehicle(Vehicle):
         q = self._q_ned_frd
         if q is None:
             return
+        q_world_flu = frames.quat_ned_frd_to_world_flu(q)
         T = np.eye(4)
-        T[:3, :3] = frames.rot_ned_frd_to_world_flu(
-            Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix())
+        T[:3, :3] = frames.quat_to_rot(q_world_flu)
         T[:3, 3] = frames.ned_to_enu(ned)
         self._hub.publish("state", VehicleState(
             t=t, world_from_body=T, velocity=frames.ned_to_enu(vel),
             angular_velocity=frames.frd_to_flu(self._rates_frd),
-            q_world_flu=frames.quat_ned_frd_to_world_flu(q), armed=self._armed,
+            q_world_flu=q_world_flu, armed=self._armed,
             in_air=self._in_air, mode=self._mode, battery=self._battery, home=self.home()))
 
     def _system_id(self) -> int:

@@ -47,7 +47,9 @@ steps processed per wall second of the loop, catching up included (1 at ``--spee
 kept up; below the vehicle's speed-up: it fell behind); ``vehicle_rate`` is the vehicle
 clock's pace (its speed-up, as measured); ``perception_load`` the wall seconds of rendering +
 perception per camera second if every frame were processed (below 1: keeps up without
-dropping a frame). All are measured on the machine at hand.
+dropping a frame), with a source that renders the next frame on its own thread while the loop
+works on this one counted at the pace of the slower of the two (:func:`step_cost`;
+``stage_ms.render`` is the rendering alone). All are measured on the machine at hand.
 """
 
 from __future__ import annotations
@@ -121,6 +123,25 @@ class _Series:
     truth: list[list[float]] = field(default_factory=list)     # x, y, vx, vy (NaN: unknown)
     planes: list[list[int]] = field(default_factory=list)
     vehicle: list[list[float]] = field(default_factory=list)   # x, y, z, yaw (telemetry)
+
+
+def step_cost(total_s: float, read_s: float, source: Any) -> float:
+    """Wall seconds a camera step costs the loop's pace: what limits how many steps a second
+    it can process, not how long one step takes from its telemetry to its estimate.
+
+    The time a read waited for the step's telemetry is idle (a source that is ahead of the
+    vehicle waits; counted as cost, it made the loop think it could afford only every 10th
+    frame: 179 of 378 ms per step in the default fly). A frame that a source rendered on its
+    own thread (``last_prefetched``) while the loop worked on the step before is
+    overlapped: the pace is set by the slower of the two, ``max(loop's work, rendering)``
+    (2 cores; the contention between them is in both wall times). Rendered inside the read,
+    the two add up. Sources that render nothing report no ``last_render_s``.
+    """
+    wait = float(getattr(source, "last_wait_s", 0.0) or 0.0)
+    render = getattr(source, "last_render_s", None)
+    if render is None or not getattr(source, "last_prefetched", False):
+        return total_s - wait
+    return max(total_s - read_s, float(render))
 
 
 def rmse(a: F64, b: F64) -> float:
@@ -324,13 +345,14 @@ class ClosedLoop:
         o, src = self.options, self.source
         started, cpu0 = time.monotonic(), time.process_time()
         step = src.read(k, self.pipeline.is_estimation_time(src.time_of(k)), o.read_timeout_s)
+        read_s = time.monotonic() - started
         self._prefetch(k, float(step.packet.t))
         true_pose = step.truth.world_from_body if step.truth is not None else None
         out = self.pipeline.step(step.packet, true_pose)
-        # The work of the step, not the time the read waited for the step's telemetry (a
-        # source that is ahead of the vehicle waits; counted as cost, it made the loop think
-        # it could afford only every 10th frame: 179 of 378 ms per step in the default fly).
-        cost = time.monotonic() - started - float(getattr(src, "last_wait_s", 0.0) or 0.0)
+        cost = step_cost(time.monotonic() - started, read_s, src)
+        render = getattr(src, "last_render_s", None)
+        if render is not None:
+            self._timing.setdefault("render", []).append(float(render))
         self._busy_s += cost
         self._cost[out.estimation].append(cost)
         self._cpu[out.estimation].append(time.process_time() - cpu0)

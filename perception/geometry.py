@@ -9,6 +9,8 @@ frame is FLU (x forward, y left, z up); cameras use the OpenCV optical frame
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
@@ -31,13 +33,36 @@ def skew(v: ArrayLike) -> F64:
 
 
 def so3_exp(phi: ArrayLike) -> F64:
-    """Rotation matrix of the rotation vector ``phi`` (rad)."""
-    return Rotation.from_rotvec(np.asarray(phi, dtype=float)).as_matrix()
+    """Rotation matrices (..., 3, 3) of rotation vectors (..., 3) (rad), by Rodrigues'
+    formula (closed form: scipy's ``Rotation`` costs ~30 us a call in per-sample loops)."""
+    phi = np.asarray(phi, dtype=float)
+    theta2 = np.einsum("...i,...i->...", phi, phi)
+    theta = np.sqrt(theta2)
+    small = theta < 1e-6
+    safe = np.where(small, 1.0, theta)
+    # Taylor series below 1e-6 rad keeps full precision where sin(x)/x cancels badly.
+    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
+    K = np.zeros(phi.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2] = -phi[..., 2], phi[..., 1]
+    K[..., 1, 0], K[..., 1, 2] = phi[..., 2], -phi[..., 0]
+    K[..., 2, 0], K[..., 2, 1] = -phi[..., 1], phi[..., 0]
+    eye = np.broadcast_to(np.eye(3), K.shape)
+    return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
 
 
 def so3_log(R: ArrayLike) -> F64:
-    """Rotation vector (rad) of the rotation matrix ``R``."""
-    return Rotation.from_matrix(np.asarray(R, dtype=float)).as_rotvec()
+    """Rotation vector (3,) (rad) of one rotation matrix ``R`` (closed form; scipy near pi,
+    where the antisymmetric part vanishes)."""
+    R = np.asarray(R, dtype=float)
+    c = min(max((R[0, 0] + R[1, 1] + R[2, 2] - 1.0) / 2.0, -1.0), 1.0)
+    theta = math.acos(c)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if theta < 1e-6:
+        return 0.5 * w
+    if math.pi - theta < 1e-4:
+        return Rotation.from_matrix(R).as_rotvec()
+    return theta / (2.0 * math.sin(theta)) * w
 
 
 def quat_to_rot(q_wxyz: ArrayLike) -> F64:

@@ -200,6 +200,67 @@ def _bilinear_at(a, b, tex, base, const, k, wt, wbase):  # pragma: no cover - co
     return o0, o1, o2
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _bilinear1_at(a, b, tex, base, const, k):  # pragma: no cover - compiled
+    """:func:`_bilinear_at` of a single-channel flat texture ``tex`` (no weights)."""
+    x = min(max(a * const[k, 0] - 0.5, 0.0), const[k, 3])
+    y = min(max((const[k, 2] - b) * const[k, 1] - 0.5, 0.0), const[k, 4])
+    x0, y0 = int(x), int(y)
+    cols = int(const[k, 5])
+    dx = 1 if x0 < const[k, 3] else 0
+    dy = cols if y0 < const[k, 4] else 0
+    fx, fy = x - x0, y - y0
+    i00 = base + y0 * cols + x0
+    top = (1.0 - fx) * tex[i00] + fx * tex[i00 + dx]
+    bottom = (1.0 - fx) * tex[i00 + dy] + fx * tex[i00 + dy + dx]
+    return (1.0 - fy) * top + fy * bottom
+
+
+@nb.njit(cache=True, nogil=True)
+def _bake_luminance_kernel(tex, off, const, dtex, doff, dconst, levels, wtex, wbase, lum,
+                           out):  # pragma: no cover - compiled
+    """Per texel of every detail level of every rect: the luminance of the smooth transport
+    field (its texels times their weights, bilinear at the texel's centre) times the texel."""
+    depth = doff.shape[1]
+    for k in range(levels.size):
+        for lvl in range(levels[k]):
+            j = k * depth + lvl
+            base = doff[k, lvl]
+            cols = int(dconst[j, 5])
+            rows = int(dconst[j, 4]) + 1
+            for i in range(rows):
+                b = dconst[j, 2] - (i + 0.5) / dconst[j, 1]
+                for c in range(cols):
+                    a = (c + 0.5) / dconst[j, 0]
+                    s0, s1, s2 = _bilinear_at(a, b, tex, off[k], const, k, wtex, wbase[k])
+                    q = base + i * cols + c
+                    out[q] = (s0 * dtex[q, 0] * lum[0] + s1 * dtex[q, 1] * lum[1]
+                              + s2 * dtex[q, 2] * lum[2])
+
+
+@nb.njit(cache=True, nogil=True)
+def _compose_luminance_kernel(ids, a, b, lods, gtex, off, const, gdetail, doff, dconst, levels,
+                              n_rects, background, out):  # pragma: no cover - compiled
+    """:func:`_compose_kernel`'s grey image from baked luminance textures: one bilinear
+    single-channel fetch per pixel (the detail level's where the rect has detail). Returns
+    the number of pixels that see the person (there is none in a static atlas)."""
+    seen = 0
+    depth = doff.shape[1]
+    for p in range(ids.size):
+        k = ids[p]
+        if k < 0:
+            out[p] = background
+        elif k >= n_rects:
+            seen += 1
+            out[p] = 0.0
+        elif levels[k] > 0:
+            out[p] = _bilinear1_at(a[p], b[p], gdetail, doff[k, lods[p]], dconst,
+                                   k * depth + lods[p])
+        else:
+            out[p] = _bilinear1_at(a[p], b[p], gtex, off[k], const, k)
+    return seen
+
+
 # ----------------------------------------------------------------------------- options
 class ColorCameraOptions(Options):
     """The colour camera (D435i RGB-like: 69 x 42 deg; 256 x 256 for data sets)."""
@@ -757,6 +818,7 @@ class RadianceAtlas:
         self.n_rects = len(rects)
         self.flat = flat
         self._detail_packed: tuple | None = None
+        self._luminance: tuple | None = None
 
     def packed(self, visible: NDArray[np.int64]
                ) -> tuple[F32, NDArray[np.int64], F64]:
@@ -782,6 +844,20 @@ class RadianceAtlas:
         if tex is None:
             tex = np.asarray(r.emission, dtype=np.float32).reshape(1, 1, 3)
         return _flat_texture(r, tex)
+
+    def luminance_baked(self) -> tuple[F32, NDArray[np.int64], F64, F32]:
+        """(luminance of every rect's texels (T,), their offsets (R,) and constants (R, 6),
+        luminance of every detail texel (D,)) for :func:`compose_luminance`: baked once, so
+        only for an atlas that does not change (the empty room's)."""
+        if self._luminance is None:
+            tex, off, const = self.packed(np.arange(self.n_rects))
+            dtex, doff, dconst, levels, wtex, woff, wshape = self.detail_packed()
+            gdetail = np.empty(len(dtex), np.float32)
+            _bake_luminance_kernel(tex, off, const, dtex, doff, dconst, levels, wtex,
+                                   _weight_base(levels, const, woff, wshape), LUMINANCE,
+                                   gdetail)
+            self._luminance = (np.ascontiguousarray(tex @ LUMINANCE), off, const, gdetail)
+        return self._luminance
 
     def detail_packed(self) -> tuple:
         """The detail textures packed (see :class:`DetailTextures`)."""
@@ -856,10 +932,7 @@ def compose_radiance(vis: Visibility, atlas: RadianceAtlas, person_radiance: NDA
     bg = np.zeros(3, np.float32) if background is None else np.asarray(background, np.float32)
     pr = (np.zeros(3, np.float32) if person_radiance is None
           else np.asarray(person_radiance, np.float32))
-    # Per rect, where its texel weights start: only where they fit the texture it is drawn
-    # with (a caller's own textures may have another grid than the transport's).
-    fits = (levels > 0) & (wshape[:, 0] == const[:, 4] + 1) & (wshape[:, 1] == const[:, 5])
-    wbase = np.where(fits, woff, -1)
+    wbase = _weight_base(levels, const, woff, wshape)
     lods = np.empty(vis.ids.shape, np.int32)
     _footprint_kernel(vis.ids, vis.a, vis.b, levels, dconst, doff.shape[1], lods)
     seen = _compose_kernel(ids, vis.a.reshape(-1), vis.b.reshape(-1), lods.reshape(-1), tex,
@@ -868,6 +941,40 @@ def compose_radiance(vis: Visibility, atlas: RadianceAtlas, person_radiance: NDA
     if seen and person_radiance is None:
         raise ValueError("the person is in view but no person radiance was given")
     return out.reshape(vis.ids.shape + out.shape[1:])
+
+
+def _weight_base(levels: NDArray, const: F64, woff: NDArray, wshape: F64) -> NDArray[np.int64]:
+    """Per rect, where its texel weights start: only where they fit the texture it is drawn
+    with (a caller's own textures may have another grid than the transport's); -1: none."""
+    fits = (levels > 0) & (wshape[:, 0] == const[:, 4] + 1) & (wshape[:, 1] == const[:, 5])
+    return np.where(fits, woff, -1)
+
+
+def compose_luminance(vis: Visibility, atlas: RadianceAtlas,
+                      background: NDArray | None = None) -> F32:
+    """The linear luminance image (H, W, 1) of one view of a static atlas (the empty room):
+    :func:`compose_radiance` with ``grey=True`` from luminance textures baked once
+    (:meth:`RadianceAtlas.luminance_baked`), a third of its texel reads.
+
+    Where a rect has detail it reads the baked product (smooth field x detail texel, at the
+    texel centres of the footprint's level) bilinearly, where :func:`compose_radiance`
+    multiplies the two fields' bilinear values at the pixel: equal at texel centres, and
+    within a fraction of the detail's own contrast between them (tests/sim/test_render.py).
+    Measured at 320 x 240 (default scene): 3.4 against 7.5 ms per view.
+    """
+    gtex, off, const, gdetail = atlas.luminance_baked()
+    _, doff, dconst, levels, _, _, _ = atlas.detail_packed()
+    ids = vis.ids.reshape(-1)
+    lods = np.empty(vis.ids.shape, np.int32)
+    _footprint_kernel(vis.ids, vis.a, vis.b, levels, dconst, doff.shape[1], lods)
+    bg = 0.0 if background is None else float(np.asarray(background, np.float32) @ LUMINANCE)
+    out = np.empty(ids.size, np.float32)
+    seen = _compose_luminance_kernel(ids, vis.a.reshape(-1), vis.b.reshape(-1),
+                                     lods.reshape(-1), gtex, off, const, gdetail, doff, dconst,
+                                     levels, atlas.n_rects, bg, out)
+    if seen:
+        raise ValueError("the person is in view of a static (empty-room) atlas")
+    return out.reshape(vis.ids.shape + (1,))
 
 
 def luminance(radiance: NDArray) -> F32:

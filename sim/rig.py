@@ -12,7 +12,8 @@ One camera step ``index`` at ``t = t0 + index / rate`` (s, the run's clock):
    read in place from the transport's flat texel array and gathered per pixel in one pass
    (:func:`sim.render.compose_radiance`) -- the colour camera's linear RGB,
    the stereo pair's luminance -- with the fine albedo texture as a static multiplicative
-   detail over the transport's coarser texels;
+   detail over the transport's coarser texels (the empty room's stereo luminance from
+   textures baked once, :func:`sim.render.compose_luminance`);
 4. the sensor model (:mod:`sim.sensor`) turns radiance into 8-bit frames, with noise drawn from
    ``default_rng([seed, SENSOR_STREAM, index, camera])``, so a frame depends only on
    (seed, index) -- not on which frames were rendered before it -- except that the exposure of
@@ -48,6 +49,7 @@ from sim.render import (
     SceneRenderer,
     TextureLayout,
     Visibility,
+    compose_luminance,
     compose_radiance,
     detail_textures,
 )
@@ -346,6 +348,8 @@ class SimRig:
 
     def _radiance(self, vis: Visibility, atlas: RadianceAtlas,
                   person: PersonPose | None, grey: bool = False) -> F32:
+        if person is None and grey:  # the empty room's stereo: baked luminance, 3x faster
+            return compose_luminance(vis, atlas, self.scene.ambient)
         person_rad = None
         if person is not None and np.any(vis.ids == self.renderer.person_id):
             person_rad = self.transport.person_radiance(person)

@@ -42,10 +42,10 @@ import numpy as np
 import pydantic
 from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import make_interp_spline
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from perception.config import Options
-from perception.geometry import se3
+from perception.geometry import se3, so3_exp, so3_log
 from sim.errors import ScenarioError
 from sim.paths import RampProfile
 from sim.scene import Box, Scene
@@ -284,10 +284,11 @@ class InterpolatedPoseSource:
         p = h00 * p0 + h10 * m0 + h01 * p1 + h11 * m1
         v = (d00 * p0 + d10 * m0 + d01 * p1 + d11 * m1) / h
         a = (s00 * p0 + s10 * m0 + s01 * p1 + s11 * m1) / h**2
-        rots = Rotation.from_matrix(np.stack([self._T[k][:3, :3], self._T[k + 1][:3, :3]]))
-        R = Slerp([t0, t1], rots)([t]).as_matrix()[0]
-        w = (rots[0].inv() * rots[1]).as_rotvec() / h
-        return BodyState(float(t), se3(R, p), v, w, a)
+        # slerp: R0 exp(x log(R0^T R1)), at the constant body rate log(R0^T R1) / h (closed
+        # forms: scipy's Slerp cost ~100 us per frame, on the render thread, under the GIL)
+        R0 = self._T[k][:3, :3]
+        phi = so3_log(R0.T @ self._T[k + 1][:3, :3])
+        return BodyState(float(t), se3(R0 @ so3_exp(x * phi), p), v, phi / h, a)
 
 
 # ----------------------------------------------------------------------------- builders

@@ -143,6 +143,11 @@ class SimSource:
         #: Wall seconds the last :meth:`read` waited for its step's telemetry (idle time, not
         #: rendering: a caller that paces itself by the cost of a step leaves it out).
         self.last_wait_s = 0.0
+        #: Wall seconds the last read step's rendering took once its telemetry was there, and
+        #: whether it ran on the render thread (prefetched: beside the caller's work on the
+        #: step before) or inside the read.
+        self.last_render_s = 0.0
+        self.last_prefetched = False
         self._render_thread: ThreadPoolExecutor | None = None
         self._prefetched: tuple[int, bool, Future] | None = None
         self._closing = False
@@ -239,18 +244,21 @@ class SimSource:
             raise MissionsError(f"sim source: step {index} was asked after step "
                                 f"{self._last_index}: steps are read in increasing order")
         pre = self._prefetched
-        if pre is not None and pre[0] == index and pre[1] == bool(full):
+        prefetched = pre is not None and pre[0] == index and pre[1] == bool(full)
+        if prefetched:
             self._prefetched = None
             began = time.monotonic()
-            packet, truth, ready_at = pre[2].result()
+            packet, truth, ready_at, done_at = pre[2].result()
             # idle: the part of this wait before the step's telemetry had arrived (the render
             # thread may have waited for it before the read began), not the rendering after
             self.last_wait_s = min(max(ready_at - began, 0.0), time.monotonic() - began)
         else:
             self._drop_prefetch()
             began = time.monotonic()
-            packet, truth, ready_at = self._render(index, bool(full), timeout_s)
+            packet, truth, ready_at, done_at = self._render(index, bool(full), timeout_s)
             self.last_wait_s = ready_at - began
+        self.last_render_s = done_at - ready_at
+        self.last_prefetched = prefetched
         t = self.time_of(index)
         prev = self.time_of(index - 1) if self._last_index is None else \
             self.time_of(self._last_index)
@@ -272,9 +280,9 @@ class SimSource:
                 log.debug("dropped prefetch of step %d: %s", pre[0], err)  # re-raises
 
     def _render(self, index: int, full: bool, timeout_s: float
-                ) -> tuple[SensorPacket, SourceTruth, float]:
+                ) -> tuple[SensorPacket, SourceTruth, float, float]:
         """Wait for step ``index``'s telemetry, then render it: (packet without IMU, truth,
-        the monotonic time the telemetry was complete)."""
+        the monotonic times the telemetry was complete and the frame was rendered)."""
         began = time.monotonic()
         deadline = began + timeout_s
         with self._cond:
@@ -297,7 +305,7 @@ class SimSource:
                 packet = dataclasses.replace(packet, color=None)
         else:
             packet, truth = self._stereo_only(index)
-        return packet, truth, ready_at
+        return packet, truth, ready_at, time.monotonic()
 
     def _stereo_only(self, index: int) -> tuple[Any, SourceTruth]:
         """A VIO-only step: the empty room's stereo pair and no colour frame.
@@ -309,7 +317,7 @@ class SimSource:
         the one ``SimRig.packet`` renders (tests/missions/test_sources_sim.py compares them
         pixel for pixel). Global shutter only (the caller falls back otherwise).
         """
-        from sim.render import compose_radiance
+        from sim.render import compose_luminance
 
         rig = self.sim_rig
         t = rig.frame_time(index)
@@ -319,7 +327,7 @@ class SimSource:
         grey = []
         for side, mount in (("left", rig.rig.body_from_left), ("right", rig.rig.body_from_right)):
             vis = rig.renderer.visibility(rig.stereo_camera, T @ mount, None)
-            lum = compose_radiance(vis, self._background, None, rig.scene.ambient, grey=True)
+            lum = compose_luminance(vis, self._background, rig.scene.ambient)
             if side == "left":  # one exposure for the pair, metered on the left image
                 rig.stereo_sensor.expose(lum)
             grey.append(rig.stereo_sensor.capture(lum, rig.rng(index, side))[..., 0])

@@ -46,6 +46,12 @@ def test_attitude_maps_vectors_consistently():
         q = frames._rot_to_quat(R_world_flu)
         back = frames.quat_ned_frd_to_world_flu(frames.quat_world_flu_to_ned_frd(q))
         np.testing.assert_allclose(back, q, atol=1e-12)
+        # the closed-form matrix of the quaternion: the matrix it came from, and scipy's
+        np.testing.assert_allclose(frames.quat_to_rot(q), R_world_flu, atol=1e-12)
+        q_ned = frames.quat_world_flu_to_ned_frd(q)
+        np.testing.assert_allclose(frames.quat_to_rot(q_ned), R_ned_frd, atol=1e-12)
+        np.testing.assert_allclose(frames.quat_to_rot(q_ned), Rotation.from_quat(
+            [*q_ned[1:], q_ned[0]]).as_matrix(), atol=1e-12)
 
 
 @pytest.mark.parametrize("yaw_ned,yaw_world", [(0.0, math.pi / 2), (math.pi / 2, 0.0),

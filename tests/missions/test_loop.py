@@ -16,7 +16,7 @@ from flight.mission import load_mission
 from flight.sitl import SitlOptions, SitlVehicle
 from flight.vehicle import connect_vehicle
 from missions.errors import MissionsError
-from missions.loop import BuiltinSitl, ClosedLoop, LoopOptions, rmse
+from missions.loop import BuiltinSitl, ClosedLoop, LoopOptions, rmse, step_cost
 from missions.planner import MissionPilot
 from missions.sources.sim import SimSource, SimSourceOptions
 from perception.nlos.infer import NlosEstimator
@@ -188,6 +188,21 @@ def test_decimation_fits_the_load_and_keeps_estimation_frames():
     vehicle.vehicle_time = 40.0  # at 4x only the estimation frames fit (0.2 x 4 = 0.8 s)
     loop._update_stride(time.monotonic() - 10.0, 0.0)
     assert loop.stride == 10 and loop._next_index(0) == 10
+
+
+def test_a_step_costs_the_slower_of_overlapped_work_or_the_sum_of_serial_work():
+    # 80 ms in all, 30 of them in the read, 10 of those waiting for the telemetry
+    camera = SimpleNamespace(last_wait_s=0.01)  # renders nothing (a device, a recording)
+    assert step_cost(0.08, 0.03, camera) == pytest.approx(0.07)
+    # rendered inside the read (20 ms): render + perception, one after the other
+    serial = SimpleNamespace(last_wait_s=0.01, last_render_s=0.02, last_prefetched=False)
+    assert step_cost(0.08, 0.03, serial) == pytest.approx(0.07)
+    # rendered on the render thread while the loop worked on the step before: the pace is
+    # the slower of the two, perception's 50 ms here, or a render of 60 ms
+    overlapped = SimpleNamespace(last_wait_s=0.01, last_render_s=0.02, last_prefetched=True)
+    assert step_cost(0.08, 0.03, overlapped) == pytest.approx(0.05)
+    overlapped.last_render_s = 0.06
+    assert step_cost(0.08, 0.03, overlapped) == pytest.approx(0.06)
 
 
 def test_builtin_sitl_refuses_bad_options():

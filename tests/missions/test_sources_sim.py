@@ -189,3 +189,7 @@ def test_a_prefetched_step_is_the_step_a_read_renders(flying):
     source.prefetch(ahead + 1, full=True)
     source.read(ahead + 1, full=True)  # complete before the prefetch began: no idle time
     assert source.last_wait_s < 0.005
+    # the read reports the rendering's own time, and that the render thread did it
+    assert source.last_prefetched and 0.0 < source.last_render_s < 5.0
+    source.read(ahead + 2, full=False)
+    assert not source.last_prefetched and 0.0 < source.last_render_s < 5.0

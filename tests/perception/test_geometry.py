@@ -21,6 +21,22 @@ def test_exp_log_round_trip_and_skew():
     np.testing.assert_allclose(g.skew(a) @ b, np.cross(a, b))
 
 
+def test_closed_form_exp_and_log_agree_with_scipy():
+    """Rodrigues' formula (batched) and its inverse against scipy's Rotation, over random
+    rotations, tiny ones (the Taylor branch) and ones near a half turn (scipy's branch)."""
+    rng = np.random.default_rng(5)
+    axes = rng.normal(size=(300, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([rng.uniform(0, np.pi - 1e-3, 200), 10 ** rng.uniform(-9, -5, 50),
+                             np.pi - 10 ** rng.uniform(-7, -5, 50)])
+    phi = axes * angles[:, None]
+    R = g.so3_exp(phi)
+    np.testing.assert_allclose(R, Rotation.from_rotvec(phi).as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(g.so3_exp(phi[7]), R[7], atol=1e-15)  # one vector: (3, 3)
+    for Rk, pk in zip(R, phi, strict=True):
+        np.testing.assert_allclose(g.so3_log(Rk), pk, atol=1e-9)
+
+
 def test_quaternion_scalar_first():
     # 90 degrees about z: w = cos(45 deg), z = sin(45 deg).
     q = g.rot_to_quat(g.so3_exp([0, 0, np.pi / 2]))

@@ -16,6 +16,7 @@ from sim.render import (
     PersonGeometry,
     RadianceAtlas,
     SceneRenderer,
+    compose_luminance,
     compose_radiance,
     import_pyrender,
     luminance,
@@ -326,6 +327,80 @@ def test_fine_texture_detail_restores_the_albedo_texture_over_coarse_texels():
     plain = compose_radiance(vis, RadianceAtlas([wall], {"w": coarse}), None)
     assert np.abs(plain[inner] - want[inner]).max() > 0.05 * want.max()
     assert detail[0][0].mean() == pytest.approx(1.0, abs=0.02)
+
+
+def _detailed_wall(seed: int, fine_shape: tuple[int, int], size: tuple[float, float],
+                   grid_shape: tuple[int, int]):
+    """A wall with a fine random colour texture over the transport's coarser texels (lit by
+    a uniform irradiance of 3 W/m^2): (wall, its atlas with detail, the smooth scale
+    albedo x H / pi (3,), the fine texture (rows, cols, 3))."""
+    from dataclasses import dataclass as _dc
+
+    from sim.radiosity import texture_mean
+    from sim.render import detail_textures
+
+    @_dc
+    class Grid:
+        rows: int
+        cols: int
+
+    rng = np.random.default_rng(seed)
+    fine = (0.5 + rng.random(fine_shape + (3,))).astype(np.float32)
+    wall = Rect("w", "wall", [0, 0, 0], [1, 0, 0], [0, 0, 1], size, [0.5, 0.4, 0.3],
+                texture=fine)
+    grid = Grid(*grid_shape)
+    coarse = wall.albedo * texture_mean(wall, grid.rows, grid.cols) * 3.0 / np.pi
+    atlas = RadianceAtlas([wall], {"w": coarse}, detail_textures([wall], {"w": grid}))
+    return wall, atlas, wall.albedo * 3.0 / np.pi, fine
+
+
+def _wall_points(a: np.ndarray, b: np.ndarray, k: int = 0):
+    from sim.render import Visibility
+
+    A, B = np.meshgrid(a, b)
+    return A, B, Visibility(np.full(A.shape, k, np.int32), np.ones(A.shape, np.float32),
+                            A.astype(np.float32), B.astype(np.float32),
+                            np.zeros(A.shape, np.int32))
+
+
+def test_baked_luminance_is_the_grey_composition_at_texel_centres_and_close_between():
+    _, atlas, scale, fine = _detailed_wall(2, (40, 80), (2.0, 1.0), (5, 10))
+    lum = np.array([0.2126, 0.7152, 0.0722])
+    # at every fine texel centre (footprint level 0), away from the clamped border: exact
+    A, B, vis = _wall_points((np.arange(80) + 0.5) * 2.0 / 80, 1.0 - (np.arange(40) + 0.5) / 40)
+    inner = (A > 0.1) & (A < 1.9) & (B > 0.1) & (B < 0.9)
+    got = compose_luminance(vis, atlas)[..., 0]
+    want = (scale * fine) @ lum
+    np.testing.assert_allclose(got[inner], want[inner], rtol=1e-4)
+    np.testing.assert_allclose(got, compose_radiance(vis, atlas, None, grey=True)[..., 0],
+                               rtol=1e-4)
+    # between the centres the two interpolate different fields (the product's, the factors'):
+    # close, but not the same
+    _, _, vis = _wall_points(np.linspace(0.11, 1.89, 97), np.linspace(0.11, 0.89, 53))
+    got = compose_luminance(vis, atlas)[..., 0]
+    ref = compose_radiance(vis, atlas, None, grey=True)[..., 0]
+    rel = np.abs(got - ref) / ref
+    assert rel.mean() < 0.01 and rel.max() < 0.05 and rel.max() > 0
+    # pixels that miss every rect show the background's luminance; the person has no place
+    # in an empty room
+    _, _, sky = _wall_points(np.array([0.5, 1.0]), np.array([0.5]), k=-1)
+    np.testing.assert_allclose(compose_luminance(sky, atlas, np.array([1.0, 2.0, 4.0])),
+                               1.0 * 0.2126 + 2.0 * 0.7152 + 4.0 * 0.0722, rtol=1e-6)
+    _, _, person = _wall_points(np.array([0.5]), np.array([0.5]), k=1)
+    with pytest.raises(ValueError, match="person"):
+        compose_luminance(person, atlas)
+
+
+def test_baked_luminance_keeps_the_footprint_filtering():
+    """A distant wall (8 fine texels per pixel) through the baked luminance: the same area
+    means as the grey composition reads, not a point sample's full contrast."""
+    _, atlas, scale, fine = _detailed_wall(3, (128, 256), (2.56, 1.28), (64, 128))
+    A, B, vis = _wall_points(np.arange(0.32, 2.24, 0.08), np.arange(0.32, 0.96, 0.08))
+    got = compose_luminance(vis, atlas)[..., 0]
+    ref = compose_radiance(vis, atlas, None, grey=True)[..., 0]
+    lum = (scale * fine) @ np.array([0.2126, 0.7152, 0.0722])
+    point = lum[np.round((1.28 - B) / 0.01).astype(int), np.round(A / 0.01).astype(int)]
+    assert np.sqrt(np.mean((got - ref) ** 2)) < 0.2 * np.sqrt(np.mean((point - ref) ** 2))
 
 
 def test_texture_filtered_to_the_pixel_footprint_keeps_the_area_mean():

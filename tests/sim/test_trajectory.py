@@ -195,6 +195,18 @@ def test_interpolated_source_follows_reported_poses(scene):
         np.testing.assert_allclose(got.angular_velocity, want.angular_velocity, atol=2e-2)
     held = src.state(25.0)
     np.testing.assert_allclose(held.world_from_body, truth.state(20.0).world_from_body)
+    # between two samples: scipy's slerp and its constant body rate
+    from scipy.spatial.transform import Slerp
+
+    two = InterpolatedPoseSource()
+    rots = Rotation.from_rotvec([[0.1, -0.4, 0.3], [0.5, 0.2, -1.1]])
+    for tk, rk in zip((0.0, 0.5), rots, strict=True):
+        two.append(tk, se3(rk.as_matrix(), [0.0, 0.0, 1.0]))
+    mid = two.state(0.2)
+    np.testing.assert_allclose(mid.rotation, Slerp([0.0, 0.5], rots)([0.2]).as_matrix()[0],
+                               atol=1e-12)
+    np.testing.assert_allclose(mid.angular_velocity, (rots[0].inv() * rots[1]).as_rotvec() / 0.5,
+                               atol=1e-12)
     with pytest.raises(ValueError, match="increasing"):
         src.append(1.0, se3())
 
