@@ -296,6 +296,10 @@ class MavlinkVehicle(Vehicle):
             except VehicleError as err:
                 log.warning("vehicle refused a %g Hz HIGHRES_IMU stream: %s",
                             self.options.imu_rate_hz, err)
+        for name in self.options.quiet_streams:
+            # not waited for: a vehicle that keeps a stream only costs parsing (and an
+            # unanswered request would cost the retries' seconds at every connect)
+            self.stop_message(getattr(M, f"MAVLINK_MSG_ID_{name}"), wait=False)
 
     def close(self) -> None:
         self._offboard_on.clear()
@@ -575,6 +579,17 @@ class MavlinkVehicle(Vehicle):
         """Ask the vehicle to stream a message at ``rate_hz`` (MAV_CMD_SET_MESSAGE_INTERVAL)."""
         self.command_long(M.MAV_CMD_SET_MESSAGE_INTERVAL, [message_id, 1e6 / rate_hz],
                           f"set_message_interval({message_id}, {rate_hz:g} Hz)")
+
+    def stop_message(self, message_id: int, wait: bool = True) -> None:
+        """Ask the vehicle to stop streaming a message on this link (interval -1); with
+        ``wait=False``, send the request once and do not wait for its COMMAND_ACK."""
+        if wait:
+            self.command_long(M.MAV_CMD_SET_MESSAGE_INTERVAL, [message_id, -1.0],
+                              f"stop_message({message_id})")
+            return
+        self.send(self.mav.command_long_encode(
+            self.target_system, self.target_component, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+            message_id, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0))
 
     def arm(self) -> None:
         self.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, [1.0], "arm")

@@ -182,6 +182,21 @@ class VehicleOptions:
     imu_rate_hz: float = 200.0
     #: Position tolerance for the waits of takeoff/goto (m).
     position_tolerance_m: float = 0.3
+    #: Streams of PX4's API-link profile this client does not read, switched off on its link
+    #: at connect (MAV_CMD_SET_MESSAGE_INTERVAL, interval -1; PX4 keeps intervals per link,
+    #: so a ground station's link still gets them): 130 of ~440 messages a second that the
+    #: telemetry thread would otherwise parse beside perception. The pymavlink backend only
+    #: (MAVSDK picks its own streams).
+    quiet_streams: tuple[str, ...] = ("ATTITUDE", "GLOBAL_POSITION_INT", "ODOMETRY")
+
+    def __post_init__(self) -> None:
+        from pymavlink.dialects.v20 import common as mavlink
+
+        for name in self.quiet_streams:
+            known = isinstance(getattr(mavlink, f"MAVLINK_MSG_ID_{name}", None), int)
+            if not known:
+                raise ValueError(f"VehicleOptions.quiet_streams: {name!r} is not a MAVLink "
+                                 "message name (e.g. 'ATTITUDE')")
 
 
 class Subscription:

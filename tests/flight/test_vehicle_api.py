@@ -117,6 +117,40 @@ def test_px4_yaw_semantics_over_pymavlink(instance):
     assert 0.6 < turned < 1.3, turned
 
 
+def _types_within(v, seconds: float) -> set[str]:
+    q = v._expect(lambda m: True)
+    time.sleep(seconds)
+    v._unexpect(q)
+    return {q.get().get_type() for _ in range(q.qsize())}
+
+
+def test_the_client_switches_off_the_streams_it_does_not_read(instance):
+    quiet = {"ATTITUDE", "GLOBAL_POSITION_INT", "ODOMETRY"}
+    with SitlProcess({"speed": 4.0, "instance": instance}):
+        v = connect_vehicle(api_url(instance), "pymavlink", timeout=15.0, options=NO_IMU)
+        try:
+            v.wait_ready(30.0)
+            got = _types_within(v, 0.5)
+        finally:
+            v.close()
+        assert "LOCAL_POSITION_NED" in got and "ATTITUDE_QUATERNION" in got
+        assert not got & quiet
+        # a client that keeps them (the first one switched them off on this link: asked back)
+        v = connect_vehicle(api_url(instance), "pymavlink", timeout=15.0,
+                            options=VehicleOptions(imu_rate_hz=0, quiet_streams=()))
+        try:
+            v.wait_ready(30.0)
+            v.set_message_interval(mavlink2.MAVLINK_MSG_ID_ATTITUDE, 50.0)
+            v.set_message_interval(mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 50.0)
+            v.set_message_interval(mavlink2.MAVLINK_MSG_ID_ODOMETRY, 30.0)
+            got = _types_within(v, 0.5)
+        finally:
+            v.close()
+        assert quiet <= got
+    with pytest.raises(ValueError, match="quiet_streams.*'ATTITUDES'"):
+        VehicleOptions(quiet_streams=("ATTITUDES",))
+
+
 def test_replanning_in_flight(instance):
     """Insert two viewpoints after the first waypoint; once they are flown, replace the rest.
 
