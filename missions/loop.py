@@ -66,6 +66,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Iterator
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any, Self, TextIO
 
@@ -97,6 +98,8 @@ class LoopOptions(Options):
     load_target: float = pydantic.Field(0.85, gt=0.0, le=1.0)
     #: Run-clock seconds on the ground before the pilot starts (VIO's static initialisation).
     ground_s: float = pydantic.Field(1.5, ge=0.0)
+    #: Wall seconds a landing waits for a pilot still starting (uploading, arming) to finish.
+    pilot_start_timeout_s: float = pydantic.Field(30.0, gt=0.0)
     #: Send healthy VIO poses to the autopilot as external vision (ODOMETRY).
     vision_odometry: bool = True
     #: Wall seconds between status lines.
@@ -246,6 +249,7 @@ class ClosedLoop:
         self._wall0 = self._veh0 = math.nan
         self._t_flight0: float | None = None
         self._t_done: float | None = None
+        self._pilot_start: Future | None = None
         self._tty = bool(getattr(status, "isatty", lambda: False)())
 
     # ------------------------------------------------------------------ events
@@ -324,9 +328,9 @@ class ClosedLoop:
             state = self._process(k)
             t_flight0 = self._t_flight0
             if t_flight0 is None and self._t_last >= o.ground_s:
-                self.pilot.start()
+                self._start_pilot()
                 self._t_flight0 = t_flight0 = float(self.vehicle.vehicle_time)
-            if t_flight0 is not None:
+            if t_flight0 is not None and self._pilot_started():
                 self.pilot.update(float(self.vehicle.vehicle_time), self.pipeline.last_person,
                                   self.vehicle.latest())
                 if self.vehicle.vehicle_time - t_flight0 > o.flight_timeout_s:
@@ -339,6 +343,36 @@ class ClosedLoop:
                 self._land("after the source ended")
                 break
         return k
+
+    def _start_pilot(self) -> None:
+        """Start the pilot (arm, uploads, take-off) on a thread of its own: the commands'
+        round trips -- 1.7 s for the fixed pilot's geofence and mission uploads on the
+        built-in SITL, longer over a radio -- would stall the camera steps, and the loop then
+        ran 2 s behind for the next 5 s of the flight."""
+        started: Future = Future()
+
+        def run() -> None:
+            try:
+                self.pilot.start()
+            except BaseException as err:  # noqa: BLE001 - re-raised on the loop's thread
+                started.set_exception(err)
+            else:
+                started.set_result(None)
+
+        self._pilot_start = started
+        threading.Thread(target=run, name="pilot-start", daemon=True).start()
+
+    def _pilot_started(self, wait_s: float = 0.0) -> bool:
+        """Whether the pilot's start has finished (waiting up to ``wait_s``); its error, if
+        it failed, is raised here."""
+        started = self._pilot_start
+        if started is None:
+            return False
+        try:
+            started.result(timeout=wait_s)
+        except TimeoutError:
+            return False
+        return True
 
     def _process(self, k: int) -> Any:
         """Camera step ``k``: read, perception, figures, recorder; returns the telemetry."""
@@ -431,6 +465,10 @@ class ClosedLoop:
 
     def _land_now(self, why: str) -> None:
         try:
+            if self._pilot_start is not None and not self._pilot_start.done():
+                # mid-start (uploading, arming, taking off): let it finish, then land
+                with contextlib.suppress(Exception):
+                    self._pilot_start.result(timeout=self.options.pilot_start_timeout_s)
             s = self.vehicle.latest()
             if s is not None and s.in_air:
                 self.pilot.abort()

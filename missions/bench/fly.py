@@ -7,10 +7,14 @@ simulator rendering from the reported pose, VIO at camera rate, planes + NLOS + 
 - ``realtime_factor``: vehicle seconds per wall second over the whole run (the SITL keeps
   ``--speed`` unless its host starves it);
 - ``perception_load``: wall seconds of rendering + perception per camera second if every
-  frame were processed (VIO-only frames at the camera rate, estimation frames at 2 Hz);
-  below 1.0 the loop keeps up without dropping frames;
-- ``perception_cpu_load``: the same from the CPU seconds the loop's (single) thread spent:
-  what an uncontended core would need (on a busy machine the wall figures include waiting);
+  frame were processed (VIO-only frames at the camera rate, estimation frames at 2 Hz; a
+  frame rendered on the source's render thread beside the loop's work counts at the pace of
+  the slower of the two, ``missions.loop.step_cost``); below 1.0 the loop keeps up without
+  dropping frames (the loop's decimation aims below ``load_target``, 0.85);
+- ``perception_cpu_load``: the same from the CPU seconds of the whole process (render
+  thread, telemetry and recorder included) per processed step;
+- ``stage_ms``: mean wall milliseconds per processed step of rendering (``render``, on the
+  render thread) and of VIO, planes, NLOS and fusion (the estimation stages at 2 Hz);
 - ``frames_skipped``: VIO-only frames the loop dropped to keep up (estimation steps are never
   dropped), ``lag_s`` how far the processed frames trailed the vehicle clock;
 - ``keeps_up``: no frame skipped and the lag below one estimation period;

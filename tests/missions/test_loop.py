@@ -4,6 +4,7 @@ the reported pose, the perception pipeline, external vision back to the autopilo
 from __future__ import annotations
 
 import math
+import threading
 import time
 from types import SimpleNamespace
 
@@ -203,6 +204,33 @@ def test_a_step_costs_the_slower_of_overlapped_work_or_the_sum_of_serial_work():
     assert step_cost(0.08, 0.03, overlapped) == pytest.approx(0.05)
     overlapped.last_render_s = 0.06
     assert step_cost(0.08, 0.03, overlapped) == pytest.approx(0.06)
+
+
+def test_the_pilot_starts_beside_the_loop_and_its_error_reaches_the_loop():
+    class SlowPilot:
+        def __init__(self, error: Exception | None = None) -> None:
+            self.error, self.release = error, threading.Event()
+
+        def start(self) -> None:
+            self.release.wait(5.0)  # uploading, arming: round trips to the vehicle
+            if self.error is not None:
+                raise self.error
+
+    pilot = SlowPilot()
+    loop = ClosedLoop(None, _FakeSource(latest=0), None, pilot)
+    assert not loop._pilot_started()
+    began = time.monotonic()
+    loop._start_pilot()
+    assert time.monotonic() - began < 0.1  # the camera steps go on meanwhile
+    assert not loop._pilot_started()
+    pilot.release.set()
+    assert loop._pilot_started(wait_s=2.0)
+    failing = SlowPilot(MissionsError("arming refused"))
+    loop = ClosedLoop(None, _FakeSource(latest=0), None, failing)
+    loop._start_pilot()
+    failing.release.set()
+    with pytest.raises(MissionsError, match="arming refused"):
+        loop._pilot_started(wait_s=2.0)
 
 
 def test_builtin_sitl_refuses_bad_options():
