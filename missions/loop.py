@@ -27,13 +27,17 @@ VIO-only frames* when it cannot keep up, never an estimation frame (difference i
 their spacing), and VIO still gets every IMU sample (the source delivers the skipped steps'
 IMU with the next frame; VIO bridges the frame gap with the IMU):
 
-- decimation (``decimate``): from the measured cost of its VIO-only and estimation frames
-  and the vehicle's measured speed, the loop processes every s-th camera frame, s the
-  smallest divisor of camera rate / estimation rate (1, 2, 5, 10 at 20 and 2 Hz, so the
-  estimation frames stay on the grid) whose cost fits ``load_target`` of the wall clock:
-  VIO then sees evenly spaced frames (KLT tracks better than after irregular gaps);
-- the lag rule: still more than ``max_lag_frames`` steps behind (a burst), the loop jumps to
-  the newest complete step, but never past the next estimation step.
+- the lag rule: more than ``max_lag_frames`` steps behind (a burst), the loop jumps to the
+  newest complete step, but never past the next estimation step;
+- decimation (``decimate``, off by default): from the measured cost of its VIO-only and
+  estimation frames and the vehicle's measured speed, the loop processes every s-th camera
+  frame, s the smallest divisor of camera rate / estimation rate (1, 2, 5, 10 at 20 and
+  2 Hz, so the estimation frames stay on the grid) whose cost fits ``load_target`` of the
+  wall clock: VIO then sees evenly spaced frames. Off, because it processes fewer frames
+  than the loop can: in three paired runs of ``pathfinder bench fly`` (2 shared cores) the
+  lag rule alone processed 338 / 389 / 428 of ~460 frames against 268 / 304 / 324 with
+  decimation, VIO's position RMSE was 0.106 / 0.067 / 0.049 m against 0.118 / 0.098 /
+  0.081 m, and the lag stayed below 0.4 s (0.32 s with decimation).
 
 The cost is a coarser VIO frame rate (``frames_skipped``, ``vio_stride``); if even the
 estimation steps cannot keep up, the lag grows and is reported (``lag_s``): then fly slower
@@ -93,7 +97,7 @@ class LoopOptions(Options):
     max_lag_frames: int = pydantic.Field(2, ge=0)
     #: Process every s-th camera frame when the measured cost says the loop cannot keep up
     #: with every one (see the module docstring); False: only the lag rule drops frames.
-    decimate: bool = True
+    decimate: bool = False
     #: Decimation keeps the loop's measured busy time below this fraction of the wall clock.
     load_target: float = pydantic.Field(0.85, gt=0.0, le=1.0)
     #: Run-clock seconds on the ground before the pilot starts (VIO's static initialisation).

@@ -179,7 +179,8 @@ def test_decimation_fits_the_load_and_keeps_estimation_frames():
     pipe = SimpleNamespace(next_estimation_t=None,
                            options=SimpleNamespace(estimation_rate_hz=2.0))
     vehicle = SimpleNamespace(vehicle_time=10.0)
-    loop = ClosedLoop(vehicle, _FakeSource(latest=5), pipe, None)
+    loop = ClosedLoop(vehicle, _FakeSource(latest=5), pipe, None,
+                      options=LoopOptions(decimate=True))
     assert loop._strides_allowed() == [1, 2, 5, 10]
     # 2 Hz x 100 ms + 18 Hz x 40 ms = 0.92 s per second: too much; every 2nd frame: 0.52
     loop._ema = {True: 0.1, False: 0.04}
@@ -189,6 +190,11 @@ def test_decimation_fits_the_load_and_keeps_estimation_frames():
     vehicle.vehicle_time = 40.0  # at 4x only the estimation frames fit (0.2 x 4 = 0.8 s)
     loop._update_stride(time.monotonic() - 10.0, 0.0)
     assert loop.stride == 10 and loop._next_index(0) == 10
+    # off (the default): every frame, the lag rule alone drops what the loop cannot keep up with
+    loop.options = LoopOptions()
+    loop.stride = 1
+    loop._update_stride(time.monotonic() - 10.0, 0.0)
+    assert loop.stride == 1
 
 
 def test_a_step_costs_the_slower_of_overlapped_work_or_the_sum_of_serial_work():
