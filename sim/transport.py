@@ -1103,6 +1103,12 @@ class _Frame:
     stab: F64
     cidx: I32
     cw: F64
+    #: Occluder lists the kernels test (rect -> candidate occluders): the static ones (rect ->
+    #: the hidden space) or this frame's, refined to the person's bounds. Kept per frame, not
+    #: on the transport, so that threads may evaluate frames at once (the render thread's
+    #: frames and the planner's texture Jacobians).
+    occ_ptr: I32 | None = None
+    occ_cand: I32 | None = None
 
 
 class LightTransport:
@@ -1400,7 +1406,6 @@ class LightTransport:
                       if counts.sum() else np.zeros(0, np.int32))
         self._map_rects = np.unique(P.rect[self.support]).astype(np.int32)
         self._all_rects = np.arange(R, dtype=np.int32)
-        self._frame_ptr, self._frame_cand = self._cand_ptr, self._cand
 
     def _patches_seeing(self, P: rad.Patches, space) -> NDArray[np.int64]:
         """Patches with a line of sight to some point of ``space`` (a Box): the only ones the
@@ -1586,7 +1591,7 @@ class LightTransport:
         stab = _visible_fraction_kernel(ca, cb, cr, first, count, E, self.overlap_dirs,
                                         opt.overlap_pixel).reshape(E, m, m)
         return _Frame(el, inside, fast, np.ascontiguousarray(maps, np.float32), lvis, omega,
-                      ldir, W, D, sph, side, stab, cidx, cw)
+                      ldir, W, D, sph, side, stab, cidx, cw, self._cand_ptr, self._cand)
 
     def _direct(self, fr: _Frame, x, n, quads, area, mode: int, vrow, group,
                 overlap: bool) -> F64:
@@ -1595,7 +1600,7 @@ class LightTransport:
         return _direct_kernel(
             c(x, float), c(n, float), c(quads, float), c(area, float), mode,
             c(vrow, np.int32), self.vis_table, fr.cidx, fr.cw,
-            c(group, np.int32), self._frame_ptr, self._frame_cand,
+            c(group, np.int32), fr.occ_ptr, fr.occ_cand,
             el.centre, el.axis, el.e1, el.e2, el.length, el.radius, el.cap, fr.maps, fr.stab,
             fr.side, fr.sph, self.light_centre, self.light_normal, self.light_area,
             self.light_emission, fr.light_vis, bool(overlap), *self.rectset._arrays())
@@ -1645,9 +1650,8 @@ class LightTransport:
         P = self.coarse
         fr = self._frame(person, reference)
         el = fr.el
-        self._frame_ptr, self._frame_cand = self._cand_ptr, self._cand
         if fr.inside and not fr.fast:
-            self._frame_occluders(el)
+            fr.occ_ptr, fr.occ_cand = self._frame_occluders(el)
         # The perturbation patches' direct change.
         d_patch = np.zeros((len(P), 3))
         if fr.inside:
@@ -1709,13 +1713,13 @@ class LightTransport:
             walls[k] = srcs
         return dH, walls
 
-    def _frame_occluders(self, el: Elements) -> None:
+    def _frame_occluders(self, el: Elements) -> tuple[I32, I32]:
         """This frame's occluder lists (rect -> the person's bounds), in place of the static
-        ones (rect -> the hidden space) while the kernels run."""
+        ones (rect -> the hidden space) for its kernels."""
         lo = (el.centre - el.radius[:, None]).min(axis=0)
         hi = (el.centre + el.radius[:, None]).max(axis=0)
-        self._frame_ptr, self._frame_cand = refine_occluders(
-            self.rectset, np.arange(len(self.scene.rects)), self._cand_ptr, self._cand, lo, hi)
+        return refine_occluders(self.rectset, np.arange(len(self.scene.rects)), self._cand_ptr,
+                                self._cand, lo, hi)
 
     def _inside(self, el: Elements) -> bool:
         hs = self.scene.hidden_space

@@ -221,6 +221,23 @@ def test_overlapping_body_parts_hide_the_background_once(dark_room):
                                rtol=0.03)
 
 
+def test_threads_evaluate_frames_of_one_transport_at_once(corridor):
+    """The render thread and the planner share the transport: frames evaluated at the same
+    time give what they give one after the other (a reference frame refines its occluder
+    lists to the person's bounds; kept on the transport, they leaked into the other frame's
+    kernels)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    lt = corridor
+    calls = [(standing_person(2.0, 6.0), True), (standing_person(1.4, 5.0), False),
+             (standing_person(2.6, 5.5), True), (standing_person(1.0, 6.2), False)] * 3
+    alone = [lt.radiance_flat(p, reference=r) for p, r in calls]
+    with ThreadPoolExecutor(4) as pool:
+        together = list(pool.map(lambda c: lt.radiance_flat(c[0], reference=c[1]), calls))
+    for a, b in zip(alone, together, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_fast_model_agrees_with_the_reference_model(corridor):
     lt = corridor
     bg = lt.background_flat
