@@ -9,7 +9,8 @@ Two pilots behind one small interface (:class:`Pilot`: ``start``, ``update``, ``
 - :class:`ActivePilot` (``--planner active``): takes off to the mission's altitude, then flies
   the planner's viewpoints in OFFBOARD (position setpoints that move toward the chosen
   viewpoint at the mission's cruise speed and turn at ``yaw_rate_dps``, so the motion stays as
-  gentle as the mission's for VIO), re-plans every ``replan_period_s`` of vehicle time, falls
+  gentle as the mission's for VIO), re-plans every ``replan_period_s`` of vehicle time (on a
+  thread of its own, so the camera steps go on meanwhile), falls
   back to the mission's waypoints (in order) when no viewpoint is informative, and returns to
   the mission's landing point and lands so as to touch down ``budget_s`` after take-off
   (default: the mission's own estimated flight time, so both pilots fly about equally long;
@@ -50,6 +51,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol
 
@@ -530,6 +532,8 @@ class ActivePilot:
         self._t_active: float | None = None
         self._t_takeoff: float | None = None
         self._next_replan = -math.inf
+        self._pool: ThreadPoolExecutor | None = None
+        self._planning: tuple[float, Future] | None = None
         self.budget_s = o.budget_s
         self.plans: list[dict[str, Any]] = []
         self.fallbacks = 0
@@ -580,9 +584,12 @@ class ActivePilot:
                                         self.setpoint_yaw)
                 self.target_yaw = self.setpoint_yaw
                 self.phase = "return"
+                self._stop_planning()
                 self.on_event("return", f"to land {self.budget_s:.1f} s after take-off")
-            elif t_vehicle >= self._next_replan:
-                self._replan(t_vehicle, person, state)
+            else:
+                if self._planning is None and t_vehicle >= self._next_replan:
+                    self._replan(t_vehicle, person, state)
+                self._take_plan(state)
         if self.phase in ("active", "return"):
             self._steer(dt)
             if self.phase == "return" and np.linalg.norm(
@@ -595,9 +602,27 @@ class ActivePilot:
             self.on_event("landed", "")
 
     def _replan(self, t: float, person: PersonEstimate | None, state: Any) -> None:
+        """Plan from this state on the planner's thread: a re-plan takes 40-280 ms (texture
+        Jacobians of new belief cells; measured in the default flight), which on the loop's
+        thread stalled that many camera steps. The loop steers toward the current target
+        meanwhile and takes the plan at the first step after it is ready."""
         self._next_replan = t + self.options.replan_period_s
-        plan = self.planner.plan(np.asarray(state.position, float), float(state.yaw), person,
-                                 self.target if self.phase == "active" else None)
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="planner")
+        self._planning = (t, self._pool.submit(
+            self.planner.plan, np.asarray(state.position, float).copy(), float(state.yaw),
+            person, self.target if self.phase == "active" else None))
+
+    def _take_plan(self, state: Any, wait_s: float | None = 0.0) -> None:
+        """Apply the pending plan once it is ready (its error is raised here)."""
+        if self._planning is None:
+            return
+        t, future = self._planning
+        try:
+            plan = future.result(timeout=wait_s)
+        except TimeoutError:
+            return
+        self._planning = None
         record = {"t": t, "gain_nats": plan.gain_nats, "feasible": plan.feasible,
                   "reason": plan.reason}
         if plan.candidate is None:
@@ -643,9 +668,17 @@ class ActivePilot:
         """Landed after the active flight."""
         return self.phase == "done"
 
+    def _stop_planning(self) -> None:
+        """Forget a pending plan (the flight no longer takes one) and end the thread."""
+        self._planning = None
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+
     def abort(self) -> None:
         """Land where the vehicle is."""
         self.phase = "landing"
+        self._stop_planning()
         self.vehicle.land(wait=True, timeout=30.0)
         self.phase = "done"
 

@@ -4,6 +4,7 @@ its constraints, its decisions, and the active pilot flown against the built-in 
 from __future__ import annotations
 
 import math
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -15,6 +16,7 @@ from flight.links import api_url
 from flight.mission import load_mission
 from flight.sitl import SitlOptions, SitlVehicle
 from flight.vehicle import connect_vehicle
+from missions.errors import MissionsError
 from missions.loop import ClosedLoop, LoopOptions
 from missions.planner import (
     ActivePilot,
@@ -158,6 +160,61 @@ def test_flight_time_of_the_default_mission():
     # up 1.5 m at 1 m/s, legs (0,0)-(0,2)-(4,2)-(4,4)-(0,4)-(0,0) at 1 m/s, down at 0.7 m/s
     assert mission_flight_time(m, np.zeros(3), 1.0, 1.0, 0.7) == pytest.approx(
         1.5 + 16.0 + 1.5 / 0.7, abs=0.01)
+
+
+def test_the_active_pilot_plans_off_the_loops_thread(setup):
+    """A re-plan runs on the planner's thread: the loop's update returns at once, steers
+    toward the current target meanwhile, and takes the plan at the first update after it is
+    ready (a planner error is raised there)."""
+    import threading
+
+    class SlowPlanner:
+        def __init__(self, planner, release: threading.Event) -> None:
+            self.inner, self.release = planner, release
+            self.options, self.altitude = planner.options, planner.altitude
+            self.threads: list[str] = []
+
+        def plan(self, *args):
+            self.threads.append(threading.current_thread().name)
+            assert self.release.wait(5.0)
+            return self.inner.plan(*args)
+
+    class Vehicle:
+        vehicle_time = 0.0
+
+        def set_position_setpoint(self, *args) -> None:
+            self.setpoint = args
+
+    release = threading.Event()
+    slow = SlowPlanner(setup.planner, release)
+    pilot = ActivePilot(Vehicle(), setup.mission, slow, setup.planner.options.model_copy(
+        update={"budget_s": 100.0}))
+    pilot.phase, pilot._t_takeoff, pilot.setpoint = "active", 0.0, np.array([1.0, 1.0, 1.5])
+    state = SimpleNamespace(position=np.array([1.0, 1.0, 1.5]), yaw=0.0, in_air=True)
+    t0 = time.monotonic()
+    pilot.update(1.0, None, state)
+    assert time.monotonic() - t0 < 0.5 and pilot.target is None and not pilot.plans
+    pilot.update(1.05, None, state)  # not ready: nothing changes, no second plan started
+    assert pilot.target is None and len(slow.threads) == 1
+    assert slow.threads[0].startswith("planner")
+    release.set()
+    pilot._planning[1].result(timeout=30.0)
+    pilot.update(1.1, None, state)
+    assert pilot.target is not None and len(pilot.plans) == 1 and pilot.plans[0]["t"] == 1.0
+
+    go = threading.Event()
+
+    def broken(*args):
+        assert go.wait(5.0)
+        raise MissionsError("no belief")
+
+    slow.plan = broken
+    pilot.update(1.0 + pilot.options.replan_period_s, None, state)  # started, not failed yet
+    go.set()
+    pilot._planning[1].exception(timeout=5.0)
+    with pytest.raises(MissionsError, match="no belief"):
+        pilot.update(3.2, None, state)
+    pilot._stop_planning()
 
 
 def test_the_active_pilot_flies_the_planners_viewpoints_and_lands(setup):
