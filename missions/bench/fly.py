@@ -22,6 +22,11 @@ simulator rendering from the reported pose, VIO at camera rate, planes + NLOS + 
   checkpoint: without the shipped one the bench runs an untrained small network, for speed).
 
 ``load_average`` (1 min, at the start and the end) says how contended the machine was.
+
+``--repeat N`` flies N times and prints the run with the median ``perception_load`` (its own
+figures, consistent with each other), with ``runs`` (the key figures of every flight) and
+``range`` (their minimum and maximum): on shared cores the same code measured from 0.48 to
+1.24 in consecutive flights, so one flight says little.
 """
 
 from __future__ import annotations
@@ -52,6 +57,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stereo-size", default="320x240", metavar="WxH")
     parser.add_argument("--instance", type=int, default=17, help="SITL instance (ports)")
     parser.add_argument("--config", default=None, help="pathfinder fly options file")
+    parser.add_argument("--repeat", type=_positive, default=1,
+                        help="flights; prints the median one with every flight's key figures")
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+#: The figures ``--repeat`` lists per flight and spans (``lag_max_s`` from ``lag_s``).
+RUN_KEYS = ("perception_load", "realtime_factor", "frames", "frames_skipped", "lag_max_s",
+            "rmse_x_mm", "centre_rmse_x_mm")
+
+
+def summarise_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The run with the median ``perception_load`` (the lower median for an even count),
+    with every run's key figures (``runs``) and their span (``range``: [min, max])."""
+    if not runs:
+        raise ValueError("no flights to summarise")
+    order = sorted(range(len(runs)), key=lambda i: runs[i]["perception_load"])
+    median = dict(runs[order[(len(runs) - 1) // 2]])
+    rows = [{k: (r.get("lag_s") or {}).get("max") if k == "lag_max_s" else r.get(k)
+             for k in RUN_KEYS} for r in runs]
+    span = {k: [min(v), max(v)] for k in RUN_KEYS
+            if (v := [row[k] for row in rows if isinstance(row[k], int | float)])}
+    median.update({"repeat": len(runs), "runs": rows, "range": span})
+    return median
 
 
 def untrained_checkpoint(directory: str | Path, preset_name: str = "small") -> Path:
@@ -72,6 +106,13 @@ def untrained_checkpoint(directory: str | Path, preset_name: str = "small") -> P
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Fly ``--repeat`` times; return the figures (see the module docstring)."""
+    repeat = getattr(args, "repeat", 1)
+    runs = [fly_once(args) for _ in range(repeat)]
+    return runs[0] if repeat == 1 else summarise_runs(runs)
+
+
+def fly_once(args: argparse.Namespace) -> dict[str, Any]:
     """Fly once; return the figures."""
     from missions.cli.fly import DEFAULT_CHECKPOINT, fly
 
