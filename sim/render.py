@@ -163,19 +163,26 @@ def _footprint_kernel(ids, a, b, levels, dconst, depth, out):  # pragma: no cove
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _bilinear_at(a, b, tex, base, const, k, wt, wbase):  # pragma: no cover - compiled
-    """Bilinear, edge-clamped texel of the texture starting at flat texel ``base``, with
-    rect k's lookup constants (texels per metre along a, along b, height, last column,
-    last row, cols); each texel times its weight in ``wt`` (same layout, from flat texel
-    ``wbase``) unless ``wbase < 0``."""
+def _texel_at(a, b, const, k):  # pragma: no cover - compiled
+    """Where a bilinear, edge-clamped lookup at wall point (a, b) reads, with rect k's lookup
+    constants (texels per metre along a, along b, height, last column, last row, cols): the
+    flat index of its top-left texel, the steps to its right and lower neighbours (0 at the
+    clamped edge) and the fractions along the row and the column."""
     x = min(max(a * const[k, 0] - 0.5, 0.0), const[k, 3])
     y = min(max((const[k, 2] - b) * const[k, 1] - 0.5, 0.0), const[k, 4])
     x0, y0 = int(x), int(y)
     cols = int(const[k, 5])
     dx = 1 if x0 < const[k, 3] else 0
     dy = cols if y0 < const[k, 4] else 0
-    fx, fy = x - x0, y - y0
-    i00 = y0 * cols + x0
+    return y0 * cols + x0, dx, dy, x - x0, y - y0
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _bilinear_at(a, b, tex, base, const, k, wt, wbase):  # pragma: no cover - compiled
+    """Bilinear, edge-clamped texel of the texture starting at flat texel ``base``, with
+    rect k's lookup constants (:func:`_texel_at`); each texel times its weight in ``wt``
+    (same layout, from flat texel ``wbase``) unless ``wbase < 0``."""
+    i00, dx, dy, fx, fy = _texel_at(a, b, const, k)
     i01, i10 = i00 + dx, i00 + dy
     i11 = i10 + dx
     w00, w01 = (1.0 - fx) * (1.0 - fy), fx * (1.0 - fy)
@@ -203,14 +210,8 @@ def _bilinear_at(a, b, tex, base, const, k, wt, wbase):  # pragma: no cover - co
 @nb.njit(cache=True, nogil=True, inline="always")
 def _bilinear1_at(a, b, tex, base, const, k):  # pragma: no cover - compiled
     """:func:`_bilinear_at` of a single-channel flat texture ``tex`` (no weights)."""
-    x = min(max(a * const[k, 0] - 0.5, 0.0), const[k, 3])
-    y = min(max((const[k, 2] - b) * const[k, 1] - 0.5, 0.0), const[k, 4])
-    x0, y0 = int(x), int(y)
-    cols = int(const[k, 5])
-    dx = 1 if x0 < const[k, 3] else 0
-    dy = cols if y0 < const[k, 4] else 0
-    fx, fy = x - x0, y - y0
-    i00 = base + y0 * cols + x0
+    i00, dx, dy, fx, fy = _texel_at(a, b, const, k)
+    i00 += base
     top = (1.0 - fx) * tex[i00] + fx * tex[i00 + dx]
     bottom = (1.0 - fx) * tex[i00 + dy] + fx * tex[i00 + dy + dx]
     return (1.0 - fy) * top + fy * bottom
