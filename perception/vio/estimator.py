@@ -18,6 +18,7 @@ last known pose with a covariance of 1e6 on the diagonal: no number to trust.
 
 from __future__ import annotations
 
+import logging
 from collections import deque
 from collections.abc import Sequence
 
@@ -39,6 +40,8 @@ from perception.vio.propagator import ImuBuffer, propagate
 from perception.vio.so3 import exp_so3
 from perception.vio.state import FilterState
 from perception.vio.updater import FeatureTrack, MsckfUpdater, UpdateStats
+
+log = logging.getLogger(__name__)
 
 F64 = NDArray[np.float64]
 UNKNOWN_COV = np.eye(6) * 1e6
@@ -261,6 +264,7 @@ class StereoMsckf:
                             status)
 
     def _diverge(self, t: float, reason: str) -> PoseEstimate:
+        log.warning("VIO at t=%.2f s: %s; re-initialising", t, reason)
         self.reinit_count += 1
         anchor = self.last_pose
         self._restart(anchor, reinit=True)
