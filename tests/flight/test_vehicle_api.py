@@ -130,6 +130,7 @@ def test_the_client_switches_off_the_streams_it_does_not_read(instance):
         v = connect_vehicle(api_url(instance), "pymavlink", timeout=15.0, options=NO_IMU)
         try:
             v.wait_ready(30.0)
+            time.sleep(0.3)  # messages sent before the vehicle took the requests
             got = _types_within(v, 0.5)
         finally:
             v.close()
