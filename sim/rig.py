@@ -396,12 +396,7 @@ class SimRig:
         vis = self._visibility(self.color_camera, self.rig.body_from_color, t, T,
                                so.color.rolling_shutter_row_s, so.color.rolling_shutter_bands,
                                geometry)
-        svis = []
-        if do_stereo:
-            svis = [self._visibility(self.stereo_camera, mount, t, T,
-                                     so.stereo.rolling_shutter_row_s,
-                                     so.stereo.rolling_shutter_bands, geometry)
-                    for mount in (self.rig.body_from_left, self.rig.body_from_right)]
+        svis = self._stereo_visibility(t, T, geometry) if do_stereo else []
         atlas = self._atlas(person, [vis, *svis], co.texture_detail)
 
         rad = self._radiance(vis, atlas, person)
@@ -415,13 +410,7 @@ class SimRig:
 
         stereo_frame = None
         if do_stereo:
-            grey = []
-            for side, v in zip(("left", "right"), svis):
-                lum = self._radiance(v, atlas, person, grey=True)
-                if side == "left":  # one exposure for the pair, metered on the left image
-                    self.stereo_sensor.expose(lum)
-                grey.append(self.stereo_sensor.capture(lum, self.rng(index, side))[..., 0])
-            stereo_frame = StereoFrame(t, grey[0], grey[1])
+            stereo_frame = self._stereo(index, t, svis, atlas, person)
             exposures["stereo"] = self.stereo_sensor.exposure_s
 
         # IMU samples with t_prev < t_k <= t: the previous frame's time, so packet k's samples
@@ -433,6 +422,33 @@ class SimRig:
                            np.asarray(pose.position, dtype=float),
                            np.asarray(pose.velocity, dtype=float), visible, exposures)
         return SensorPacket(t, stereo_frame, color, imu), truth
+
+    def stereo_frame(self, index: int, t0: float = 0.0) -> StereoFrame:
+        """The empty room's stereo pair of step ``index`` alone: the pair that
+        ``packet(index, t0, stereo=True, with_person=False)`` renders (the same noise streams
+        and exposure), without its colour camera, which costs ~40 % of such a frame (15 of
+        41 ms CPU at 320 x 240 stereo, 256 x 256 colour): the closed loop's VIO-only steps."""
+        t = self.frame_time(index, t0)
+        svis = self._stereo_visibility(t, self.world_from_body(t), None)
+        return self._stereo(index, t, svis, self.background_atlas(
+            self.camera_options.texture_detail), None)
+
+    def _stereo_visibility(self, t: float, T: F64, geometry: PersonGeometry | None
+                           ) -> list[Visibility]:
+        so = self.sensor_options.stereo
+        return [self._visibility(self.stereo_camera, mount, t, T, so.rolling_shutter_row_s,
+                                 so.rolling_shutter_bands, geometry)
+                for mount in (self.rig.body_from_left, self.rig.body_from_right)]
+
+    def _stereo(self, index: int, t: float, svis: list[Visibility], atlas: RadianceAtlas,
+                person: PersonPose | None) -> StereoFrame:
+        grey = []
+        for side, v in zip(("left", "right"), svis, strict=True):
+            lum = self._radiance(v, atlas, person, grey=True)
+            if side == "left":  # one exposure for the pair, metered on the left image
+                self.stereo_sensor.expose(lum)
+            grey.append(self.stereo_sensor.capture(lum, self.rng(index, side))[..., 0])
+        return StereoFrame(t, grey[0], grey[1])
 
     def run(self, frames: int, t0: float = 0.0, stereo: bool | None = None,
             with_person: bool = True) -> Iterator[tuple[SensorPacket, FrameTruth]]:

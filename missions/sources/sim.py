@@ -50,7 +50,7 @@ from missions.errors import MissionsError
 from missions.sources.base import SourceInfo, SourceStep, SourceTruth
 from perception.config import Options
 from perception.geometry import se3, yaw_pitch_roll_to_rot
-from perception.types import ImuSample, SensorPacket, StereoFrame
+from perception.types import ImuSample, SensorPacket
 from sim.trajectory import BodyState, InterpolatedPoseSource, StaticPose, facing_yaw
 
 F64 = NDArray[np.float64]
@@ -139,7 +139,6 @@ class SimSource:
         self._subs: list[Any] = []
         self._last_index: int | None = None
         self._started = False
-        self._background = None
         #: Wall seconds the last :meth:`read` waited for its step's telemetry (idle time, not
         #: rendering: a caller that paces itself by the cost of a step leaves it out).
         self.last_wait_s = 0.0
@@ -297,43 +296,23 @@ class SimSource:
                         f"{self._poses.last_t:.3f} s, last IMU at {self._last_imu_t:.3f} s")
                 self._cond.wait(min(left, 0.05))
         ready_at = time.monotonic()
-        if full or self.sim_rig.sensor_options.stereo.rolling_shutter_row_s > 0:
-            packet, ft = self.sim_rig.packet(index, stereo=True, with_person=full)
+        if full:
+            packet, ft = self.sim_rig.packet(index, stereo=True, with_person=True)
             truth = SourceTruth(self.time_of(index), ft.world_from_body, ft.person_position,
                                 ft.person_velocity)
-            if not full:
-                packet = dataclasses.replace(packet, color=None)
         else:
             packet, truth = self._stereo_only(index)
         return packet, truth, ready_at, time.monotonic()
 
     def _stereo_only(self, index: int) -> tuple[Any, SourceTruth]:
-        """A VIO-only step: the empty room's stereo pair and no colour frame.
-
-        The stereo half of ``SimRig.packet(index, with_person=False)`` without its colour
-        camera, which costs ~40 % of such a frame (measured: 15 of 41 ms CPU at 320 x 240
-        stereo, 256 x 256 colour) and is not read on VIO-only steps; ``SimRig.packet`` has
-        no switch for it. The same seeded noise streams and episode exposure, so the pair is
-        the one ``SimRig.packet`` renders (tests/missions/test_sources_sim.py compares them
-        pixel for pixel). Global shutter only (the caller falls back otherwise).
-        """
-        from sim.render import compose_luminance
-
+        """A VIO-only step: the empty room's stereo pair and no colour frame
+        (``SimRig.stereo_frame``: the pair ``SimRig.packet(index, with_person=False)``
+        renders, tests/missions/test_sources_sim.py compares them pixel for pixel)."""
         rig = self.sim_rig
         t = rig.frame_time(index)
-        T = rig.world_from_body(t)
-        if self._background is None:
-            self._background = rig.background_atlas(rig.camera_options.texture_detail)
-        grey = []
-        for side, mount in (("left", rig.rig.body_from_left), ("right", rig.rig.body_from_right)):
-            vis = rig.renderer.visibility(rig.stereo_camera, T @ mount, None)
-            lum = compose_luminance(vis, self._background, rig.scene.ambient)
-            if side == "left":  # one exposure for the pair, metered on the left image
-                rig.stereo_sensor.expose(lum)
-            grey.append(rig.stereo_sensor.capture(lum, rig.rng(index, side))[..., 0])
         person = rig.person.pose(t)
-        packet = SensorPacket(t, StereoFrame(t, grey[0], grey[1]), None, ())
-        return packet, SourceTruth(t, T, np.asarray(person.position, float),
+        packet = SensorPacket(t, rig.stereo_frame(index), None, ())
+        return packet, SourceTruth(t, rig.world_from_body(t), np.asarray(person.position, float),
                                    np.asarray(person.velocity, float))
 
     def close(self) -> None:

@@ -161,6 +161,21 @@ def test_rolling_shutter_rows_see_the_pose_at_their_own_time():
     assert not np.allclose(packet.color.depth[71], g0.depth[71], atol=1e-3)
 
 
+def test_the_stereo_pair_alone_is_the_empty_rooms_packets_pair_rolling_shutter_too():
+    opts = SensorOptions.model_validate({"stereo": {"rolling_shutter_row_s": 2e-4,
+                                                    "rolling_shutter_bands": 8}})
+    spin = Spin(rate=2.0)
+    for sensor in (None, opts):
+        rig = make_rig(pose=spin, sensor=sensor)
+        packet, _ = rig.packet(3, stereo=True, with_person=False)
+        pair = rig.stereo_frame(3)
+        assert pair.t == packet.stereo.t
+        np.testing.assert_array_equal(pair.left, packet.stereo.left)
+        np.testing.assert_array_equal(pair.right, packet.stereo.right)
+    # the skew is real: the rolling-shutter pair differs from the global one
+    assert not np.array_equal(pair.left, make_rig(pose=spin).stereo_frame(3).left)
+
+
 def test_imu_samples_cover_the_time_between_packets():
     calls = []
 
