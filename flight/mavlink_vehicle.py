@@ -536,12 +536,19 @@ class MavlinkVehicle(Vehicle):
 
     # ================================================================ commands
     def command_long(self, command: int, params: list[float] | tuple[float, ...],
-                     name: str | None = None) -> None:
-        """Send COMMAND_LONG and wait for an accepting COMMAND_ACK (retries like MAVSDK)."""
+                     name: str | None = None, wait: bool = True) -> None:
+        """Send COMMAND_LONG and wait for an accepting COMMAND_ACK (retries like MAVSDK);
+        with ``wait=False``, send it once and do not wait for its COMMAND_ACK."""
         p = list(params) + [0.0] * (7 - len(params))
-        self._command(command, name or _cmd_name(command),
-                      lambda conf: self.mav.command_long_encode(
-                          self.target_system, self.target_component, command, conf, *p))
+
+        def encode(conf: int) -> Any:
+            return self.mav.command_long_encode(self.target_system, self.target_component,
+                                                command, conf, *p)
+
+        if not wait:
+            self.send(encode(0))
+            return
+        self._command(command, name or _cmd_name(command), encode)
 
     def command_int(self, command: int, frame: int, params: list[float], x: int, y: int,
                     z: float, name: str | None = None) -> None:
@@ -583,13 +590,8 @@ class MavlinkVehicle(Vehicle):
     def stop_message(self, message_id: int, wait: bool = True) -> None:
         """Ask the vehicle to stop streaming a message on this link (interval -1); with
         ``wait=False``, send the request once and do not wait for its COMMAND_ACK."""
-        if wait:
-            self.command_long(M.MAV_CMD_SET_MESSAGE_INTERVAL, [message_id, -1.0],
-                              f"stop_message({message_id})")
-            return
-        self.send(self.mav.command_long_encode(
-            self.target_system, self.target_component, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-            message_id, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        self.command_long(M.MAV_CMD_SET_MESSAGE_INTERVAL, [message_id, -1.0],
+                          f"stop_message({message_id})", wait=wait)
 
     def arm(self) -> None:
         self.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, [1.0], "arm")
