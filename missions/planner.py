@@ -613,16 +613,13 @@ class ActivePilot:
             self.planner.plan, np.asarray(state.position, float).copy(), float(state.yaw),
             person, self.target if self.phase == "active" else None))
 
-    def _take_plan(self, state: Any, wait_s: float | None = 0.0) -> None:
+    def _take_plan(self, state: Any) -> None:
         """Apply the pending plan once it is ready (its error is raised here)."""
-        if self._planning is None:
+        if self._planning is None or not self._planning[1].done():
             return
         t, future = self._planning
-        try:
-            plan = future.result(timeout=wait_s)
-        except TimeoutError:
-            return
         self._planning = None
+        plan = future.result()
         record = {"t": t, "gain_nats": plan.gain_nats, "feasible": plan.feasible,
                   "reason": plan.reason}
         if plan.candidate is None:
