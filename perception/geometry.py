@@ -32,6 +32,16 @@ def skew(v: ArrayLike) -> F64:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+def skew_batch(v: ArrayLike) -> F64:
+    """Cross-product matrices (..., 3, 3) of vectors (..., 3)."""
+    v = np.asarray(v, dtype=float)
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
 def so3_exp(phi: ArrayLike) -> F64:
     """Rotation matrices (..., 3, 3) of rotation vectors (..., 3) (rad), by Rodrigues'
     formula (closed form: scipy's ``Rotation`` costs ~30 us a call in per-sample loops)."""
@@ -43,10 +53,7 @@ def so3_exp(phi: ArrayLike) -> F64:
     # Taylor series below 1e-6 rad keeps full precision where sin(x)/x cancels badly.
     a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
     b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
-    K = np.zeros(phi.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2] = -phi[..., 2], phi[..., 1]
-    K[..., 1, 0], K[..., 1, 2] = phi[..., 2], -phi[..., 0]
-    K[..., 2, 0], K[..., 2, 1] = -phi[..., 1], phi[..., 0]
+    K = skew_batch(phi)
     eye = np.broadcast_to(np.eye(3), K.shape)
     return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
 

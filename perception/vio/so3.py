@@ -1,29 +1,15 @@
-"""Small, fast SO(3) helpers for the filter's hot loops (batched Rodrigues, batched skew):
-plain numpy, where scipy's ``Rotation`` objects' per-call overhead dominates for the
-3-vectors handled hundreds of times per frame.
+"""The SO(3) helpers of the filter's hot loops under the names the VIO modules use: batched
+Rodrigues, its inverse for one matrix and batched skew matrices, plain numpy where scipy's
+``Rotation`` objects' per-call overhead dominates for the 3-vectors handled hundreds of times
+per frame. They live in ``perception.geometry``.
 """
 
 from __future__ import annotations
 
-import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from perception.geometry import skew_batch, so3_exp, so3_log
 
-from perception.geometry import so3_exp, so3_log
-
-F64 = NDArray[np.float64]
-
-
-def skew_batch(v: ArrayLike) -> F64:
-    """Cross-product matrices (..., 3, 3) of vectors (..., 3)."""
-    v = np.asarray(v, dtype=float)
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
-    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
-    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
-    return S
-
-
-#: Rodrigues' formula (..., 3) -> (..., 3, 3) and its inverse for one matrix: the closed forms
-#: in ``perception.geometry``.
+#: Rodrigues' formula (..., 3) -> (..., 3, 3) and its inverse for one matrix.
 exp_so3 = so3_exp
 log_so3 = so3_log
+
+__all__ = ["exp_so3", "log_so3", "skew_batch"]
