@@ -961,7 +961,7 @@ def compose_luminance(vis: Visibility, atlas: RadianceAtlas,
     texel centres of the footprint's level) bilinearly, where :func:`compose_radiance`
     multiplies the two fields' bilinear values at the pixel: equal at texel centres, and
     within a fraction of the detail's own contrast between them (tests/sim/test_render.py).
-    Measured at 320 x 240 (default scene): 3.4 against 7.5 ms per view.
+    Measured at 320 x 240 (default scene): 2.0-2.3 against 7.0-7.5 ms per view.
     """
     gtex, off, const, gdetail = atlas.luminance_baked()
     _, doff, dconst, levels, _, _, _ = atlas.detail_packed()
