@@ -58,6 +58,7 @@ from flight.sitl import quat
 from flight.sitl.battery import Battery
 from flight.sitl.controller import CascadeController, PositionSetpoint
 from flight.sitl.dynamics import GRAVITY, Quadrotor, QuadrotorModel, QuadrotorState
+from flight.sitl.imu import IMU_RATE_HZ, ImuSampler
 from flight.sitl.mission_runner import (
     MISSION_TYPE_MISSION,
     MISSION_TYPE_RALLY,
@@ -143,6 +144,8 @@ class Autopilot:
         self.dt_outer = self.dt * self.outer_div
         self.t = 0.0
         self._step_i = 0
+        #: The IMU (HIGHRES_IMU reads its latest sample).
+        self.imu = ImuSampler(max(1, round(physics_rate_hz / IMU_RATE_HZ)))
         self.nav = Navigator(params, np.zeros(3), 0.0)
         self.missions = MissionStore()
         self.runner = MissionRunner(params)
@@ -241,6 +244,7 @@ class Autopilot:
         self.battery.step(thrust_ratio, self.armed, self.dt)
         self._step_i += 1
         self.t = self._step_i * self.dt
+        self.imu.add(self.t, s.specific_force, s.gyro_rate)
 
     def _outer(self) -> None:
         if self.params_version_changed():

@@ -16,6 +16,9 @@ Forces and torques:
 - Ground contact: the floor is ``z = 0``. A vehicle pressed onto it stays on it (no
   penetration, no bounce), Coulomb friction stops it sliding, and the landing gear holds it
   level (roll and pitch are removed, yaw is kept). It lifts off when thrust exceeds weight.
+  The inertial readings of a step (``specific_force``, ``gyro_rate``) are its velocity and
+  attitude changes over its duration, so integrating them gives back the motion, the stop
+  at touch-down included (one 400 Hz step of ~30 g at 0.7 m/s).
 
 The rotor layout is PX4's quadrotor X: 1 front right (CCW), 2 rear left (CCW), 3 front
 left (CW), 4 rear right (CW). The default airframe is a 1.5 kg, 3DR Iris-sized quadrotor with
@@ -98,6 +101,10 @@ class QuadrotorState:
     angular_acceleration: quat.Vec3 = (0.0, 0.0, 0.0)
     #: Specific force in FRD (m/s^2) over the last step: what an accelerometer measures.
     specific_force: quat.Vec3 = (0.0, 0.0, -GRAVITY)
+    #: Mean body rate in FRD (rad/s) over the last step: the attitude change over the step as
+    #: a rate, what a gyro integrates. It equals ``rates`` in the air; when the landing gear
+    #: levels the vehicle on touch-down, the gyro feels that rotation too.
+    gyro_rate: quat.Vec3 = (0.0, 0.0, 0.0)
     on_ground: bool = True
 
 
@@ -181,6 +188,11 @@ class Quadrotor:
         if on_ground:
             pz = 0.0
         q = quat.normalized(quat.mul(q, quat.from_axis_angle(nwx * dt, nwy * dt, nwz * dt)))
+        if on_ground:
+            dx, dy, dz = quat.to_axis_angle(quat.mul(quat.conj(s.q), q))
+            s.gyro_rate = (dx / dt, dy / dt, dz / dt)
+        else:
+            s.gyro_rate = (nwx, nwy, nwz)
         s.position = (px, py, pz)
         s.velocity = (nvx, nvy, nvz)
         s.rates = (nwx, nwy, nwz)

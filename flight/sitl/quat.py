@@ -92,6 +92,16 @@ def from_axis_angle(x: float, y: float, z: float) -> Quat:
     return (math.cos(0.5 * angle), x * s, y * s, z * s)
 
 
+def to_axis_angle(q: Quat) -> Vec3:
+    """Rotation vector (axis times angle, rad, angle in [0, pi]) of a unit quaternion."""
+    w, x, y, z = q if q[0] >= 0.0 else (-q[0], -q[1], -q[2], -q[3])
+    s = math.sqrt(x * x + y * y + z * z)
+    if s < 1e-12:
+        return (2.0 * x, 2.0 * y, 2.0 * z)
+    k = 2.0 * math.atan2(s, w) / s
+    return (x * k, y * k, z * k)
+
+
 def between(a: Vec3, b: Vec3) -> Quat:
     """Shortest-arc unit quaternion rotating unit vector ``a`` onto unit vector ``b``."""
     d = dot(a, b)

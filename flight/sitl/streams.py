@@ -3,10 +3,11 @@
 Every time stamp is on the vehicle clock (``time_boot_ms`` / ``time_usec`` since boot), so the
 streams stay consistent at any ``--speed``. Positions, velocities and the attitude are the
 simulator's truth (this vehicle's "EKF"); HIGHRES_IMU is the true specific force (FRD, m/s^2)
-and body rate (rad/s) at its time stamp, plus white noise if enabled (accelerometer 0.02 m/s^2,
-gyro 0.002 rad/s, magnetometer 0.002 gauss, barometer 0.01 hPa, one sigma per sample), with the
-Earth's field at home (a dipole-free constant field: 0.216 gauss north, 0.007 east, 0.426
-down) and the ISA pressure at the vehicle's altitude.
+and body rate (rad/s), each the mean over its 5 ms period (``flight.sitl.imu``), plus white
+noise if enabled (accelerometer 0.02 m/s^2, gyro 0.002 rad/s, magnetometer 0.002 gauss,
+barometer 0.01 hPa, one sigma per sample), with the Earth's field at home (a dipole-free
+constant field: 0.216 gauss north, 0.007 east, 0.426 down) and the ISA pressure at the
+vehicle's altitude.
 
 Default rates (Hz) follow PX4's "onboard" profile on the API link and its "normal" profile on
 the ground-station link, except HIGHRES_IMU at 200 Hz on the API link (PathFinder's VIO uses
@@ -260,9 +261,11 @@ class Telemetry:
         return mavlink.MAVLink_vfr_hud_message(gs, gs, hdg, thr, alt, -s.velocity[2])
 
     def highres_imu(self) -> mavlink.MAVLink_message:
-        """HIGHRES_IMU: specific force (FRD, m/s^2), rates, field, pressure; vehicle time."""
+        """HIGHRES_IMU: the IMU's latest sample (its period's mean specific force, FRD,
+        m/s^2, and body rate, rad/s, stamped at the period's end), field, pressure."""
         s = self.ap.state
-        acc, gyr = list(s.specific_force), list(s.rates)
+        sample = self.ap.imu.sample
+        acc, gyr = list(sample.accel), list(sample.gyro)
         mag = list(quat.rotate_inv(s.q, EARTH_FIELD_NED_GAUSS))
         _, _, alt = self._geo()
         press = pressure_hpa(alt)
@@ -273,7 +276,7 @@ class Telemetry:
             mag = [m + 0.002 * e for m, e in zip(mag, n[6:9])]
             press += 0.01 * n[9]
         return mavlink.MAVLink_highres_imu_message(
-            self._us(), *acc, *gyr, *mag, press, 0.0, alt, 25.0, 0x1FFF, 0)
+            round(sample.t * 1e6), *acc, *gyr, *mag, press, 0.0, alt, 25.0, 0x1FFF, 0)
 
     def altitude(self) -> mavlink.MAVLink_message:
         """ALTITUDE: monotonic, AMSL, local, relative (terrain unknown: NaN)."""
