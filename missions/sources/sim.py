@@ -22,10 +22,21 @@ VIO, and the colour frame is only read at the estimation rate.
 
 ``prefetch(k, full)`` renders step k on the source's render thread while the caller works on
 the step before (the closed loop runs perception on step k-1 meanwhile); ``read(k, full)``
-then takes that frame. The render kernels and the GL pass release the GIL, so the two
-overlap on two cores (measured with ``pathfinder bench fly``). A prefetch that the read
-does not ask for is waited for and dropped (rendering is deterministic per step, so
-nothing else changes); the IMU samples are always collected by ``read``.
+then takes that frame. A prefetch that the read does not ask for is waited for and dropped
+(rendering is deterministic per step, so nothing else changes); the IMU samples are always
+collected by ``read``.
+
+Where the frames are rendered (``SimSourceOptions.render_process``): in this process, by
+``sim_rig`` (the render kernels and the GL pass release the GIL, the rest of the rendering
+holds it against the loop's perception), or in a child process of its own
+(:class:`missions.sources.render_worker.RenderWorker`, truly beside the loop on a second
+core): the render thread then waits for the step's telemetry as before, sends the child the
+pose samples that arrived since its last request, and blocks in the pipe (the GIL released)
+until the frame comes back. The child builds its own rig from the same scenario while this
+process builds ``sim_rig`` (which the relay-wall planner uses: scene, transport, renderer,
+colour sensor); ``sim_rig``'s sensors mirror the child's exposures after every frame. The
+frames are the same pixel for pixel either way (tests/missions/test_render_worker.py);
+``last_render_s`` is the child's rendering time.
 
 Cameras on the ground: the autopilot reports the body (IMU) at floor level when landed, so
 the cameras are mounted ``camera_height_m`` above the body origin (default 0.1 m, a small
@@ -34,6 +45,7 @@ quadrotor's camera height), so they do not sit in the floor before take-off.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import math
@@ -48,10 +60,17 @@ from numpy.typing import NDArray
 
 from missions.errors import MissionsError
 from missions.sources.base import SourceInfo, SourceStep, SourceTruth
+from missions.sources.render_worker import (
+    PoseSamples,
+    RenderWorker,
+    mirror_sensors,
+    render_step,
+    rig_fingerprint,
+    warm_up_rig,
+)
 from perception.config import Options
-from perception.geometry import se3, yaw_pitch_roll_to_rot
 from perception.types import ImuSample, SensorPacket
-from sim.trajectory import BodyState, InterpolatedPoseSource, StaticPose, facing_yaw
+from sim.trajectory import BodyState, InterpolatedPoseSource
 
 F64 = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -69,23 +88,54 @@ class SimSourceOptions(Options):
     #: Telemetry samples kept for interpolation (at 30 Hz: over two minutes).
     max_pose_samples: int = pydantic.Field(4096, ge=16)
     #: Render two frames before the run (compiles the kernels, warms the transport), so the
-    #: first real frame is not late by the compilation time.
+    #: first real frame is not late by the compilation time (with ``render_process``: in the
+    #: child, whose rig renders the frames).
     warm_up: bool = True
+    #: Render the frames in a child process (see the module docstring) instead of on a thread
+    #: of this one, which shares the GIL with the loop's perception. Off by measurement on
+    #: this project's 2 shared cores (``pathfinder bench fly --json``, median flights):
+    #: in five quiet interleaved on/off pairs (--repeat 2) both kept up (449-460 frames, none
+    #: skipped), perception_load 0.42-0.54 on against 0.44-0.69 off, lag_s.max 0.14-0.19 s
+    #: against 0.16-0.25 s; beside one busy process, two pairs: 0.57/0.76 on against
+    #: 0.62/0.60 off, all keeping up; on a host overloaded by other work (load average 5-7),
+    #: on lost (1.49 against 0.88). Its costs are certain: start-up 2-3 s longer (two rigs,
+    #: partly overlapped), ~7 % more CPU in all (the child's rig, pickling the frames),
+    #: ~650 MB more memory. Worth trying where more cores are free.
+    render_process: bool = False
 
 
 class _LockedPoses:
-    """The interpolated reported poses, safe against the telemetry thread's appends."""
+    """The interpolated reported poses, safe against the telemetry thread's appends; with
+    ``forward``, the samples also queue for a render process's own pose source."""
 
-    def __init__(self, max_samples: int) -> None:
+    def __init__(self, max_samples: int, forward: bool = False) -> None:
         self.poses = InterpolatedPoseSource(max_samples)
         self.lock = threading.Lock()
         self.last_t = -math.inf
+        # the child keeps the last max_samples samples too: older ones need not travel
+        self._new: collections.deque[tuple[float, F64, F64]] | None = \
+            collections.deque(maxlen=max_samples) if forward else None
 
     def append(self, t: float, world_from_body: F64, velocity: F64) -> None:
         with self.lock:
             if t > self.last_t:  # telemetry stamps are ms: skip a repeated stamp
                 self.poses.append(t, world_from_body, velocity)
                 self.last_t = t
+                if self._new is not None:
+                    self._new.append((t, np.array(world_from_body, float),
+                                      np.array(velocity, float)))
+
+    def take_new(self) -> PoseSamples:
+        """The samples appended since the last call: times (n,), poses (n, 4, 4), velocities
+        (n, 3)."""
+        with self.lock:
+            new = list(self._new or ())
+            if self._new is not None:
+                self._new.clear()
+        if not new:
+            return np.zeros(0), np.zeros((0, 4, 4)), np.zeros((0, 3))
+        t, T, v = zip(*new, strict=True)
+        return np.array(t, float), np.stack(T), np.stack(v)
 
     def state(self, t: float) -> BodyState:
         with self.lock:
@@ -110,6 +160,15 @@ def with_cameras(scenario: Any, options: SimSourceOptions) -> Any:
     return scenario.model_copy(update={"camera": camera})
 
 
+def render_scenario(scenario: Any, rig: Any = None) -> Any:
+    """The scenario a render process builds its rig from: the source's, with a given rig's
+    cameras, sensors and seed (a given rig's own, which the in-process source renders with)."""
+    if rig is None:
+        return scenario
+    return scenario.model_copy(update={"camera": rig.camera_options,
+                                       "sensor": rig.sensor_options, "seed": rig.seed})
+
+
 class SimSource:
     """Rendered camera steps of a scenario, driven by a vehicle's telemetry and IMU."""
 
@@ -120,10 +179,21 @@ class SimSource:
         self.options = o = options or SimSourceOptions()
         self.vehicle = vehicle
         self.scenario = with_cameras(scenario, o)
-        self._poses = _LockedPoses(o.max_pose_samples)
-        #: The simulator behind the source (scene, transport, person, sensors).
-        self.sim_rig = rig if rig is not None else SimRig.from_scenario(
-            self.scenario, pose_source=self._poses)
+        self._poses = _LockedPoses(o.max_pose_samples, forward=o.render_process)
+        # started first: the child builds its rig while this process builds its own
+        self._worker = RenderWorker(render_scenario(self.scenario, rig), o.max_pose_samples,
+                                    o.warm_up) if o.render_process else None
+        try:
+            #: The simulator behind the source (scene, transport, person, sensors); with
+            #: ``render_process`` it renders no frames and its sensors mirror the child's.
+            self.sim_rig = rig if rig is not None else SimRig.from_scenario(
+                self.scenario, pose_source=self._poses)
+            if self._worker is not None:
+                self._check_worker(self._worker.wait_ready())
+        except BaseException:
+            if self._worker is not None:
+                self._worker.close()
+            raise
         self.sim_rig.pose_source = self._poses
         self.sim_rig.imu = None  # the IMU is the vehicle's, added per read
         self.rig = self.sim_rig.rig
@@ -142,29 +212,30 @@ class SimSource:
         #: Wall seconds the last :meth:`read` waited for its step's telemetry (idle time, not
         #: rendering: a caller that paces itself by the cost of a step leaves it out).
         self.last_wait_s = 0.0
-        #: Wall seconds the last read step's rendering took once its telemetry was there, and
-        #: whether it ran on the render thread (prefetched: beside the caller's work on the
-        #: step before) or inside the read.
+        #: Wall seconds the last read step's rendering took once its telemetry was there (the
+        #: child's own time with ``render_process``), and whether it ran on the render thread
+        #: (prefetched: beside the caller's work on the step before) or inside the read.
         self.last_render_s = 0.0
         self.last_prefetched = False
         self._render_thread: ThreadPoolExecutor | None = None
         self._prefetched: tuple[int, bool, Future] | None = None
         self._closing = False
-        if o.warm_up:
-            self.warm_up()
+        if o.warm_up and self._worker is None:  # a child warms its own rig: this one renders
+            self.warm_up()                     # no frames then
+
+    def _check_worker(self, ready: dict[str, Any]) -> None:
+        """Refuse a render process whose rig would not render this process's frames."""
+        assert self._worker is not None
+        if ready.get("fingerprint") != rig_fingerprint(self.sim_rig):
+            raise MissionsError("sim source: the render process built another rig than "
+                                "this process's (scene, seed, cameras or sensors differ): "
+                                "a given rig must be built from the source's scenario")
+        log.debug("render process %s ready in %.2f s", self._worker.pid,
+                  ready.get("start_s", math.nan))
 
     def warm_up(self) -> None:
         """Render a full and a VIO-only frame from the camera space's centre (not delivered)."""
-        scene = self.sim_rig.scene
-        c = scene.camera_space.centre
-        pose = se3(yaw_pitch_roll_to_rot(facing_yaw(scene)), [c[0], c[1], 1.5])
-        self.sim_rig.pose_source = StaticPose(pose)
-        try:
-            self.sim_rig.packet(0, stereo=True, with_person=True)
-            self._stereo_only(1)
-        finally:
-            self.sim_rig.pose_source = self._poses
-            self.sim_rig.reset()
+        warm_up_rig(self.sim_rig, self._poses)
 
     # ------------------------------------------------------------------ telemetry
     def _on_state(self, s: Any) -> None:
@@ -197,6 +268,8 @@ class SimSource:
                                 "(connect and wait_ready first)")
         self.clock_offset_s = t_vehicle
         self.sim_rig.reset()
+        if self._worker is not None:
+            self._worker.reset()
         self._subs = [self.vehicle.subscribe(self._on_state),
                       self.vehicle.subscribe_imu(self._on_imu)]
         self._started = True
@@ -247,16 +320,16 @@ class SimSource:
         if prefetched:
             self._prefetched = None
             began = time.monotonic()
-            packet, truth, ready_at, done_at = pre[2].result()
+            packet, truth, ready_at, render_s = pre[2].result()
             # idle: the part of this wait before the step's telemetry had arrived (the render
             # thread may have waited for it before the read began), not the rendering after
             self.last_wait_s = min(max(ready_at - began, 0.0), time.monotonic() - began)
         else:
             self._drop_prefetch()
             began = time.monotonic()
-            packet, truth, ready_at, done_at = self._render(index, bool(full), timeout_s)
+            packet, truth, ready_at, render_s = self._render(index, bool(full), timeout_s)
             self.last_wait_s = ready_at - began
-        self.last_render_s = done_at - ready_at
+        self.last_render_s = render_s
         self.last_prefetched = prefetched
         t = self.time_of(index)
         prev = self.time_of(index - 1) if self._last_index is None else \
@@ -281,7 +354,7 @@ class SimSource:
     def _render(self, index: int, full: bool, timeout_s: float
                 ) -> tuple[SensorPacket, SourceTruth, float, float]:
         """Wait for step ``index``'s telemetry, then render it: (packet without IMU, truth,
-        the monotonic times the telemetry was complete and the frame was rendered)."""
+        the monotonic time the telemetry was complete, the rendering's seconds)."""
         began = time.monotonic()
         deadline = began + timeout_s
         with self._cond:
@@ -296,27 +369,22 @@ class SimSource:
                         f"{self._poses.last_t:.3f} s, last IMU at {self._last_imu_t:.3f} s")
                 self._cond.wait(min(left, 0.05))
         ready_at = time.monotonic()
-        if full:
-            packet, ft = self.sim_rig.packet(index, stereo=True, with_person=True)
-            truth = SourceTruth(self.time_of(index), ft.world_from_body, ft.person_position,
-                                ft.person_velocity)
-        else:
-            packet, truth = self._stereo_only(index)
-        return packet, truth, ready_at, time.monotonic()
-
-    def _stereo_only(self, index: int) -> tuple[Any, SourceTruth]:
-        """A VIO-only step: the empty room's stereo pair and no colour frame
-        (``SimRig.stereo_frame``: the pair ``SimRig.packet(index, with_person=False)``
-        renders, tests/missions/test_sources_sim.py compares them pixel for pixel)."""
-        rig = self.sim_rig
-        t = rig.frame_time(index)
-        person = rig.person.pose(t)
-        packet = SensorPacket(t, rig.stereo_frame(index), None, ())
-        return packet, SourceTruth(t, rig.world_from_body(t), np.asarray(person.position, float),
-                                   np.asarray(person.velocity, float))
+        if self._worker is not None:
+            # blocks in the pipe, the GIL released, while the child renders
+            step = self._worker.render(index, full, self._poses.take_new())
+            # the parent's sensors as the child's: the active pilot plans with the exposure
+            # this rig's colour sensor metered on the first frame
+            mirror_sensors(self.sim_rig, step.exposures, step.metered)
+            return step.packet, step.truth, ready_at, step.render_s
+        # a VIO-only step is the empty room's stereo pair alone (SimRig.stereo_frame: the pair
+        # SimRig.packet(index, with_person=False) renders, compared pixel for pixel in
+        # tests/missions/test_sources_sim.py)
+        packet, truth = render_step(self.sim_rig, index, full)
+        return packet, truth, ready_at, time.monotonic() - ready_at
 
     def close(self) -> None:
-        """Unsubscribe, stop the render thread and release the renderer (idempotent)."""
+        """Unsubscribe, stop the render thread and process, release the renderer
+        (idempotent)."""
         for s in self._subs:
             s.cancel()
         self._subs = []
@@ -327,5 +395,7 @@ class SimSource:
         if self._render_thread is not None:
             self._render_thread.shutdown(wait=True)
             self._render_thread = None
+        if self._worker is not None:
+            self._worker.close()
         if self.sim_rig is not None:
             self.sim_rig.close()
