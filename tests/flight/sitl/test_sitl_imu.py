@@ -23,26 +23,29 @@ def landing(tilt_rad: float = 0.05) -> Quadrotor:
 
 def fly(quad: Quadrotor, sampler: ImuSampler, seconds: float, thrust: float
         ) -> tuple[list, list]:
-    """Step the vehicle; (every IMU sample, the attitude at each sample's end)."""
+    """Step the vehicle, reading the IMU every period as HIGHRES_IMU does; (the samples,
+    the attitude at each sample's time)."""
     samples, attitudes = [], []
     for i in range(1, round(seconds / DT) + 1):
         quad.step([thrust] * 4, DT)
-        before = sampler.sample
         sampler.add(i * DT, quad.state.specific_force, quad.state.gyro_rate)
-        if sampler.sample is not before:
+        if i % STEPS == 0:
             samples.append(sampler.sample)
             attitudes.append(quad.state.q)
     return samples, attitudes
 
 
-def test_samples_are_the_mean_of_their_steps_stamped_at_the_period_end():
+def test_a_sample_is_the_mean_of_the_last_periods_steps_stamped_at_its_last():
     sampler = ImuSampler(STEPS)
+    assert sampler.sample.accel == (0.0, 0.0, -GRAVITY)  # at rest before the first step
     sampler.add(DT, (1.0, 2.0, 3.0), (0.1, 0.0, 0.0))
-    assert sampler.sample.t == 0.0  # half a period: nothing new yet
+    assert sampler.sample.t == DT and sampler.sample.accel == pytest.approx((1.0, 2.0, 3.0))
     sampler.add(2 * DT, (3.0, 0.0, -1.0), (0.3, 0.0, 0.2))
     assert sampler.sample.t == 2 * DT
     assert sampler.sample.accel == pytest.approx((2.0, 1.0, 1.0))
     assert sampler.sample.gyro == pytest.approx((0.2, 0.0, 0.1))
+    sampler.add(3 * DT, (5.0, 0.0, 0.0), (0.0, 0.0, 0.0))  # the oldest step drops out
+    assert sampler.sample.t == 3 * DT and sampler.sample.accel == pytest.approx((4.0, 0.0, -0.5))
     with pytest.raises(ValueError, match="steps_per_sample"):
         ImuSampler(0)
 
