@@ -534,14 +534,19 @@ class ActivePilot:
         self._next_replan = -math.inf
         self._pool: ThreadPoolExecutor | None = None
         self._planning: tuple[float, Future] | None = None
+        self._exposure: Future | None = None
         self.budget_s = o.budget_s
         self.plans: list[dict[str, Any]] = []
         self.fallbacks = 0
 
     def start(self) -> None:
         """Arm and take off to the mission's altitude (not waiting)."""
-        # The colour sensor metered its exposure on the run's first frame: plan with it.
-        self.planner.set_exposure(self.planner.rig.color_sensor.exposure_s)
+        # The colour sensor metered its exposure on the run's first frame: plan with it. Its
+        # information weights take 0.1-0.2 s to build alone and 0.8 s in a busy flight
+        # (default scenario), so they are built on the planner's thread while the vehicle
+        # arms and climbs; the first plan, queued behind them on that one thread, uses them.
+        self._exposure = self._planner_pool().submit(
+            self.planner.set_exposure, self.planner.rig.color_sensor.exposure_s)
         s = self.vehicle.latest()
         if s is not None and s.home is not None:
             self.mission = self.mission.rebased(s.home.origin())
@@ -607,11 +612,22 @@ class ActivePilot:
         thread stalled that many camera steps. The loop steers toward the current target
         meanwhile and takes the plan at the first step after it is ready."""
         self._next_replan = t + self.options.replan_period_s
+        self._planning = (t, self._planner_pool().submit(
+            self._plan, np.asarray(state.position, float).copy(), float(state.yaw),
+            person, self.target if self.phase == "active" else None))
+
+    def _planner_pool(self) -> ThreadPoolExecutor:
+        """The planner's one thread (its tasks run in the order they were submitted)."""
         if self._pool is None:
             self._pool = ThreadPoolExecutor(1, thread_name_prefix="planner")
-        self._planning = (t, self._pool.submit(
-            self.planner.plan, np.asarray(state.position, float).copy(), float(state.yaw),
-            person, self.target if self.phase == "active" else None))
+        return self._pool
+
+    def _plan(self, *args: Any) -> Plan:
+        """The planner's plan, once the start's exposure weights are built (queued before it
+        on the same thread, so already done: their error becomes the plan's)."""
+        if self._exposure is not None:
+            self._exposure.result()
+        return self.planner.plan(*args)
 
     def _take_plan(self, state: Any) -> None:
         """Apply the pending plan once it is ready (its error is raised here)."""

@@ -217,6 +217,73 @@ def test_the_active_pilot_plans_off_the_loops_thread(setup):
     pilot._stop_planning()
 
 
+def test_the_active_pilot_arms_before_its_exposure_weights_are_built(setup):
+    """The start's information weights (0.1-0.8 s) are built on the planner's thread while the
+    vehicle arms and climbs; the first plan runs after them, and their error is its error."""
+    import threading
+
+    built, release = [], threading.Event()
+
+    class Planner:
+        def __init__(self, planner) -> None:
+            self.inner, self.options, self.altitude = planner, planner.options, planner.altitude
+            self.rig = SimpleNamespace(color_sensor=SimpleNamespace(exposure_s=0.004))
+
+        def set_exposure(self, exposure_s: float) -> None:
+            assert release.wait(5.0)
+            if exposure_s < 0:
+                raise MissionsError("bad exposure")
+            built.append((exposure_s, threading.current_thread().name))
+
+        def plan(self, *args):
+            assert built, "planned before the exposure weights were built"
+            return self.inner.plan(*args)
+
+    class Vehicle:
+        vehicle_time = 0.0
+        armed = False
+
+        def latest(self):
+            return None
+
+        def arm(self) -> None:
+            self.armed = True
+
+        def takeoff(self, altitude: float, wait: bool = True) -> None:
+            assert not wait
+
+        def set_position_setpoint(self, *args) -> None:
+            pass
+
+    planner = Planner(setup.planner)
+    vehicle = Vehicle()
+    options = setup.planner.options.model_copy(update={"budget_s": 100.0})
+    pilot = ActivePilot(vehicle, setup.mission, planner, options)
+    t0 = time.monotonic()
+    pilot.start()
+    assert vehicle.armed and pilot.phase == "takeoff" and time.monotonic() - t0 < 0.5
+    assert not built  # still building
+    pilot.phase, pilot.setpoint = "active", np.array([1.0, 1.0, 1.5])
+    state = SimpleNamespace(position=np.array([1.0, 1.0, 1.5]), yaw=0.0, in_air=True)
+    pilot.update(1.0, None, state)  # queued behind the weights
+    release.set()
+    pilot._planning[1].result(timeout=30.0)
+    pilot.update(1.1, None, state)
+    assert built == [(0.004, built[0][1])] and built[0][1].startswith("planner")
+    assert pilot.target is not None and len(pilot.plans) == 1
+    pilot._stop_planning()
+
+    planner.rig.color_sensor.exposure_s = -1.0  # a start whose weights fail
+    pilot = ActivePilot(vehicle, setup.mission, planner, options)
+    pilot.start()
+    pilot.phase, pilot.setpoint = "active", np.array([1.0, 1.0, 1.5])
+    pilot.update(1.0, None, state)
+    pilot._planning[1].exception(timeout=5.0)
+    with pytest.raises(MissionsError, match="bad exposure"):
+        pilot.update(1.1, None, state)
+    pilot._stop_planning()
+
+
 def test_the_active_pilot_flies_the_planners_viewpoints_and_lands(setup):
     instance = free_instance()
     sitl = SitlVehicle(SitlOptions(speed=2.0, instance=instance)).start()
