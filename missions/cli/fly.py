@@ -113,7 +113,10 @@ def _config_model() -> Any:
             {"planes": {"detector": {"kind": "oracle"}}})
         planner: PlannerOptions = PlannerOptions(kind="active")
         loop: LoopOptions = LoopOptions()
-        source: SimSourceOptions = SimSourceOptions(stereo_size=(320, 240))
+        # rendering in a child process: more frames processed when the host is slow
+        # (SimSourceOptions.render_process has the figures)
+        source: SimSourceOptions = SimSourceOptions(stereo_size=(320, 240),
+                                                    render_process=True)
         recording: RecordingOptions = RecordingOptions()
         report: ReportOptions = ReportOptions()
         preflight: PreflightOptions = PreflightOptions()

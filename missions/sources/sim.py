@@ -92,15 +92,17 @@ class SimSourceOptions(Options):
     #: child, whose rig renders the frames).
     warm_up: bool = True
     #: Render the frames in a child process (see the module docstring) instead of on a thread
-    #: of this one, which shares the GIL with the loop's perception. Off by measurement on
-    #: this project's 2 shared cores (``pathfinder bench fly --json``, median flights):
-    #: in five quiet interleaved on/off pairs (--repeat 2) both kept up (449-460 frames, none
-    #: skipped), perception_load 0.42-0.54 on against 0.44-0.69 off, lag_s.max 0.14-0.19 s
-    #: against 0.16-0.25 s; beside one busy process, two pairs: 0.57/0.76 on against
-    #: 0.62/0.60 off, all keeping up; on a host overloaded by other work (load average 5-7),
-    #: on lost (1.49 against 0.88). Its costs are certain: start-up 2-3 s longer (two rigs,
-    #: partly overlapped), ~7 % more CPU in all (the child's rig, pickling the frames),
-    #: ~650 MB more memory. Worth trying where more cores are free.
+    #: of this one, which shares the GIL with the loop's perception. Measured on this
+    #: project's 2 shared cores (``pathfinder bench fly --json --repeat 2``, interleaved
+    #: on/off pairs): in five quiet pairs both kept up (449-460 frames, none skipped), lag
+    #: max 0.14-0.19 s on against 0.16-0.25 s off; in two pairs in a slow phase of the host,
+    #: 380/411 and 420/445 frames processed on against 360/375 and 425/373 off (of ~455),
+    #: perception_load 0.89-1.03 against 0.99-1.16; beside one busy process no difference;
+    #: on a host overloaded by other work (load average 5-7) on lost (1.49 against 0.88).
+    #: Costs: start-up 2-3 s longer (two rigs, partly overlapped), ~7 % more CPU in all (the
+    #: child's rig, pickling the frames), ~650 MB more memory. Off here (a library default:
+    #: a source for a few frames need not start a process); on in ``pathfinder fly``'s
+    #: configuration, whose flights it speeds up.
     render_process: bool = False
 
 
