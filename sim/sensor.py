@@ -198,6 +198,19 @@ class SensorModel:
         self._metered = False
         self.exposure_s = float(self.options.exposure_s)
 
+    @property
+    def metered(self) -> bool:
+        """Whether this episode's exposure has been metered (``episode`` mode keeps it)."""
+        return self._metered
+
+    def adopt_exposure(self, exposure_s: float, metered: bool) -> None:
+        """Take another sensor's exposure state: a copy of this one rendering elsewhere (the
+        sim source's render process) meters, and this one follows."""
+        if not (math.isfinite(exposure_s) and exposure_s > 0):
+            raise ValueError(f"exposure_s must be positive and finite, got {exposure_s}")
+        self.exposure_s = float(exposure_s)
+        self._metered = bool(metered)
+
     def expose(self, radiance: NDArray) -> float:
         """Apply the auto-exposure mode to this frame's radiance; return the exposure (s)."""
         mode = self.options.auto_exposure

@@ -123,17 +123,15 @@ def sensor_state(rig: Any) -> tuple[dict[str, float], dict[str, bool]]:
     """The rig's colour and stereo sensors' exposures (s) and whether they metered them."""
     sensors = {"color": rig.color_sensor, "stereo": rig.stereo_sensor}
     return ({k: float(s.exposure_s) for k, s in sensors.items()},
-            {k: bool(getattr(s, "_metered", False)) for k, s in sensors.items()})
+            {k: s.metered for k, s in sensors.items()})
 
 
 def mirror_sensors(rig: Any, exposures: dict[str, float], metered: dict[str, bool]) -> None:
     """Give ``rig``'s sensors the exposures (and metering state) of the child's."""
     for name, sensor in (("color", rig.color_sensor), ("stereo", rig.stereo_sensor)):
-        sensor.exposure_s = float(exposures[name])
-        # SensorModel keeps "metered this episode" in a private flag; copied too, so a frame
-        # the parent's rig renders itself (the tests' references) keeps the episode's exposure
-        # as the child's does instead of metering its own
-        sensor._metered = bool(metered[name])
+        # the metering state too: a frame the parent's rig renders itself (the tests'
+        # references) then keeps the episode's exposure as the child's does
+        sensor.adopt_exposure(float(exposures[name]), bool(metered[name]))
 
 
 def rig_fingerprint(rig: Any) -> str:

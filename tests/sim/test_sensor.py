@@ -119,6 +119,21 @@ def test_auto_exposure_modes():
     assert s.metered_exposure(flat(0.0)) == o.max_exposure_s
 
 
+def test_an_adopted_exposure_is_kept_for_the_episode():
+    o = SensorModelOptions(auto_exposure="episode", ae_target=0.2, vignetting_exponent=0,
+                           dark_current_e_s=0)
+    metering, follower = SensorModel(o, CAM), SensorModel(o, CAM)
+    t1 = metering.expose(flat(0.05))
+    assert metering.metered and not follower.metered
+    follower.adopt_exposure(metering.exposure_s, metering.metered)
+    assert follower.expose(flat(0.5)) == t1  # metered elsewhere: not metered again
+    follower.start_episode()
+    assert not follower.metered and follower.expose(flat(0.5)) == pytest.approx(t1 / 10,
+                                                                                 rel=1e-5)
+    with pytest.raises(ValueError, match="exposure_s"):
+        follower.adopt_exposure(0.0, True)
+
+
 def test_capture_is_deterministic_for_a_seed():
     s = SensorModel(SensorModelOptions(), CAM)
     s.expose(flat(0.1))
