@@ -12,7 +12,7 @@ run: setup
 	$(PF) fly --out $(OUT)
 
 test: setup
-	PYOPENGL_PLATFORM=egl $(VENV)/bin/python -m pytest -n 2 -q
+	PYOPENGL_PLATFORM=egl $(VENV)/bin/python -m pytest -n 2 -q --durations=15
 
 lint: setup
 	$(VENV)/bin/ruff check flight perception sim missions tests
