@@ -218,6 +218,41 @@ def crb_of(fim: NDArray) -> float:
     return math.sqrt((F[0, 0] + F[1, 1]) / det)
 
 
+def pair_information(fim_now: NDArray, fim_prev: NDArray, dt: float) -> F64:
+    """Fisher information (4x4) of two frames ``dt`` apart about ``(X, V)``: the person's floor
+    position at the later frame and its velocity over the step, with ``X_prev = X - V dt`` (what
+    a difference image of the two frames measures: DPP-T's input)."""
+    if not dt > 0:
+        raise ValueError(f"dt must be positive, got {dt}")
+    eye = np.eye(2)
+    a_now = np.hstack([eye, np.zeros((2, 2))])
+    a_prev = np.hstack([eye, -dt * eye])
+    return (a_now.T @ np.asarray(fim_now, float) @ a_now
+            + a_prev.T @ np.asarray(fim_prev, float) @ a_prev)
+
+
+def velocity_bound_sq(fim_now: NDArray, fim_prev: NDArray, dt: float,
+                      prior_position: NDArray | None = None,
+                      prior_velocity: NDArray | None = None) -> float:
+    """``trace`` of the velocity block of the (Bayesian) information's inverse, (m/s)^2.
+
+    Without priors it is ``(trace(F_now^-1) + trace(F_prev^-1)) / dt^2``: the velocity from two
+    frames is no better than the difference of two position estimates (inf where either frame's
+    information is singular). With Gaussian priors of the position and the velocity (their
+    inverse covariances) it is the van Trees bound of that pair."""
+    J = pair_information(fim_now, fim_prev, dt)
+    if prior_position is not None:
+        J[:2, :2] += np.asarray(prior_position, float)
+    if prior_velocity is not None:
+        J[2:, 2:] += np.asarray(prior_velocity, float)
+    if not np.all(np.isfinite(J)):
+        return math.inf
+    w = np.linalg.eigvalsh(J)
+    if not w[0] > 1e-12 * max(w[-1], 1e-300):
+        return math.inf
+    return float(np.trace(np.linalg.inv(J)[2:, 2:]))
+
+
 def relay_mask(scene: Scene, vis: Visibility, relay_only: bool = True) -> NDArray[np.bool_]:
     """Pixels that see relay walls (or any rect when ``relay_only`` is False)."""
     ids = vis.ids
@@ -300,6 +335,16 @@ class TrialFisher:
     def static_crb_m(self) -> float:
         """The bound if the person stood still over the trial (information summed)."""
         return crb_of(sum((f.fim for f in self.frames), np.zeros((2, 2))))
+
+    @property
+    def velocity_crb_m_s(self) -> float:
+        """RMS over consecutive frame pairs of the two-frame velocity bound (m/s; inf with
+        fewer than two frames or a singular frame): see :func:`velocity_bound_sq`."""
+        pairs = list(zip(self.frames[:-1], self.frames[1:], strict=True))
+        if not pairs:
+            return math.inf
+        return math.sqrt(float(np.mean([velocity_bound_sq(b.fim, a.fim, b.t - a.t)
+                                        for a, b in pairs])))
 
 
 def trial_fisher(rig, times: Iterable[float], options: CrbOptions | None = None,

@@ -4,7 +4,9 @@
 estimation rate from t = 0): per frame the bound ``sqrt(trace(F^-1))`` (mm) of the colour
 frame's Fisher information about the person's floor position, counting the relay-wall pixels
 (``--all-walls``: every wall pixel), and over the trial the frame-wise bound
-``sqrt(mean_k trace(F_k^-1))`` and the bound if the person stood still (information summed).
+``sqrt(mean_k trace(F_k^-1))``, the bound if the person stood still (information summed), and
+the two-frame bound on the person's velocity (RMS over consecutive pairs, mm/s: what any
+estimator reading a pair of frames, as DPP-T reads their difference, can do at best).
 The exposure is metered on the first frame, as a data set episode's is. It is
 ``pathfinder sim crb`` (registered through missions/cli/sim.py's EXTENSIONS).
 """
@@ -81,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
                        "crb_mm": _mm(f.crb_m), "pixels": f.pixels, "exposure_s": f.exposure_s,
                        "fim": np.asarray(f.fim).tolist()} for f in trial.frames],
            "trial": {"crb_mm": _mm(trial.crb_m), "static_crb_mm": _mm(trial.static_crb_m),
+                     "velocity_crb_mm_s": _mm(trial.velocity_crb_m_s),
                      "frames": len(trial.frames)}}
     if args.json:
         print(json.dumps(doc, indent=1))
@@ -99,4 +102,7 @@ def run(args: argparse.Namespace) -> int:
 
     print(f"trial: CRB {fmt(t['crb_mm'])} (frame-wise RMS), standing still "
           f"{fmt(t['static_crb_mm'])}")
+    v = t["velocity_crb_mm_s"]
+    print("velocity from two frames: CRB " + ("n/a (one frame)" if len(trial.frames) < 2 else
+                                              "singular" if v is None else f"{v:.1f} mm/s"))
     return 0

@@ -10,7 +10,16 @@ model (shot, read, quantisation noise), counting the relay-wall pixels. Per tria
 - ``bcrb``: the Bayesian (van Trees) bound ``sqrt(mean_k trace((F_k + J_p)^-1))`` with a
   Gaussian prior of the person's positions (``J_p`` the inverse covariance of where people
   walk in the evaluated trials): a tracker that knows the room may beat the frame-wise CRB
-  when the frames carry little information (it is then biased toward the room), but not this.
+  when the frames carry little information (it is then biased toward the room), but not this;
+- ``crb_v`` and ``bcrb_v``: the same two bounds on the person's velocity from each picked
+  frame and the step before it (``sim.crb.velocity_bound_sq``: the information of the pair
+  about the position and the velocity over the step, which is what a difference image
+  measures; the Bayesian one adds the position prior and a Gaussian prior of the velocities,
+  ``J_v``, the inverse covariance of the true velocities in the evaluated trials). The
+  velocity ablation is only meaningful where ``bcrb_v`` is clearly below the error of
+  "standing still": otherwise no estimator reading two frames can do much better than zero.
+  A picked frame that is a trial's first step has no step before it and counts only for the
+  position bounds.
 
 The exposure is the one the rig meters on the episode's first frame (t = 0), as the generator's
 auto-exposure did; when the camera is replayed from the episode's stored poses (the rebuilt
@@ -40,6 +49,10 @@ class TrialBound:
     bcrb_m: float | None
     pixels: float
     singular_frames: int
+    #: The two-frame velocity bounds (m/s; None where no picked frame has a step before it,
+    #: or, for the Bayesian one, without priors).
+    crb_v_mps: float | None = None
+    bcrb_v_mps: float | None = None
 
 
 def bayesian_bound(fims: list[F64], prior_info: NDArray | None) -> float | None:
@@ -62,16 +75,39 @@ def _frame(rig, t: float, cam, exposure_s: float | None, pose: NDArray | None):
                            np.asarray(pose, np.float64), jac, cam, exposure_s, rig.detail, o, t)
 
 
+def velocity_bounds(fims: list[F64], prev_fims: list[F64 | None], dts: list[float],
+                    prior_info: NDArray | None = None, velocity_prior_info: NDArray | None = None
+                    ) -> tuple[float | None, float | None]:
+    """(frame-pair CRB, Bayesian bound) on the velocity (m/s), RMS over the frames that have a
+    step before them (``prev_fims[k]`` not None); None where none has, and a Bayesian bound
+    only with both priors."""
+    from sim.crb import velocity_bound_sq
+
+    pairs = [(F, P, dt) for F, P, dt in zip(fims, prev_fims, dts, strict=True) if P is not None]
+    if not pairs:
+        return None, None
+    crb = math.sqrt(float(np.mean([velocity_bound_sq(F, P, dt) for F, P, dt in pairs])))
+    if prior_info is None or velocity_prior_info is None:
+        return crb, None
+    bcrb = math.sqrt(float(np.mean([velocity_bound_sq(F, P, dt, prior_info, velocity_prior_info)
+                                    for F, P, dt in pairs])))
+    return crb, bcrb
+
+
 def trial_bound(rig, episode: int, times: list[float], resolution: tuple[int, int] | None,
-                prior_info: NDArray | None = None, poses: list[NDArray] | None = None
-                ) -> TrialBound:
+                prior_info: NDArray | None = None, poses: list[NDArray] | None = None,
+                prev: list[tuple[float, NDArray | None] | None] | None = None,
+                velocity_prior_info: NDArray | None = None) -> TrialBound:
     """The bounds of one trial at ``times`` (s) of its rig; ``poses`` (one colour-camera
     ``world_from_camera`` per time, e.g. the episode's stored ones) replace the rig's camera
     trajectory, and the exposure is then metered at the first of them (the t = 0 frame the
-    generator metered on is not stored)."""
+    generator metered on is not stored). ``prev`` (one per time: the step before it as
+    ``(time, pose or None)``, or None for a trial's first step) adds the velocity bounds."""
     cam = rig.color_camera.scaled(*resolution) if resolution else None
     if poses is not None and len(poses) != len(times):
         raise ValueError(f"{len(poses)} poses for {len(times)} times")
+    if prev is not None and len(prev) != len(times):
+        raise ValueError(f"{len(prev)} previous steps for {len(times)} times")
     if poses is None:
         first = _frame(rig, 0.0, cam, None, None)  # the episode's metered exposure
     else:
@@ -83,10 +119,17 @@ def trial_bound(rig, episode: int, times: list[float], resolution: tuple[int, in
     finite = [b for b in bounds if math.isfinite(b)]
     crb_m = math.sqrt(float(np.mean(np.square(bounds)))) if len(finite) == len(bounds) \
         else math.inf
+    crb_v = bcrb_v = None
+    if prev is not None:
+        prev_fims = [None if p is None else _frame(rig, float(p[0]), cam, first.exposure_s,
+                                                   p[1]).fim for p in prev]
+        dts = [float(t) - (float(p[0]) if p is not None else math.nan)
+               for t, p in zip(times, prev, strict=True)]
+        crb_v, bcrb_v = velocity_bounds(fims, prev_fims, dts, prior_info, velocity_prior_info)
     return TrialBound(episode, tuple(float(t) for t in times), tuple(fims), crb_m,
                       bayesian_bound(fims, prior_info),
                       float(np.mean([f.pixels for f in frames])),
-                      len(bounds) - len(finite))
+                      len(bounds) - len(finite), crb_v, bcrb_v)
 
 
 def prior_information(positions: list[NDArray]) -> F64:

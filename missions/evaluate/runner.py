@@ -67,6 +67,7 @@ class Trajectories:
 
     t: dict[int, np.ndarray] = field(default_factory=dict)
     truth: dict[int, np.ndarray] = field(default_factory=dict)
+    velocity: dict[int, np.ndarray] = field(default_factory=dict)
     room: dict[int, tuple[np.ndarray, float]] = field(default_factory=dict)
     estimates: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)
     errors: dict[str, list[TrialErrors]] = field(default_factory=dict)
@@ -144,6 +145,7 @@ def evaluate(opts: EvalOptions) -> tuple[dict[str, Any], Trajectories]:
     try:
         for ep in iter_episodes(opts.data, entries):
             tr.t[ep.index], tr.truth[ep.index] = ep.t, ep.position
+            tr.velocity[ep.index] = ep.velocity
             tr.room[ep.index] = (ep.room_center, ep.room_size)
             motion_of[ep.index] = ep.motion
             main = methods.plane_estimates(estimator, ep)
@@ -178,17 +180,19 @@ def evaluate(opts: EvalOptions) -> tuple[dict[str, Any], Trajectories]:
             status[name] = (f"not run: {len(set(frames_missing))} trials have no full frames "
                             "(/steps/frame); evaluate on a data set rendered with frames")
 
-    crb_doc, crb_stats, bcrb_stats = _bounds(opts, manifest, entries, tr)
+    crb_doc, bound_stats = _bounds(opts, manifest, entries, tr)
     doc = _document(opts, manifest, entries, errs, status, ckinfo, planes_used, motion_of,
-                    crb_doc, crb_stats, bcrb_stats, nv is not None)
+                    crb_doc, bound_stats, nv is not None)
     doc["seconds"] = time.perf_counter() - t_start
     doc["targets"] = schema.targets(doc)
     return schema.validate(doc), tr
 
 
 def _bounds(opts: EvalOptions, manifest: dict[str, Any], entries: list[dict[str, Any]],
-            tr: Trajectories) -> tuple[dict[str, Any], Any, Any]:
-    """The CRB and Bayesian bound of every trial (skipped when crb_frames is 0)."""
+            tr: Trajectories) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The CRB and Bayesian bound of every trial, on position and velocity (skipped when
+    crb_frames is 0): (the ``crb`` entry, {"crb_x_mm", "bcrb_x_mm", "crb_v_mm_s",
+    "bcrb_v_mm_s": mean and std over trials or None})."""
     from missions.evaluate.rigs import (
         MIN_FRAME_AGREEMENT,
         EpisodeRebuildError,
@@ -200,10 +204,12 @@ def _bounds(opts: EvalOptions, manifest: dict[str, Any], entries: list[dict[str,
 
     info: dict[str, Any] = {"frames_per_trial": opts.crb_frames,
                             "resolution": list(opts.crb_resolution or []) or "full",
-                            "per_trial_mm": {}, "per_trial_bcrb_mm": {}, "errors": []}
+                            "per_trial_mm": {}, "per_trial_bcrb_mm": {},
+                            "per_trial_v_mm_s": {}, "per_trial_bcrb_v_mm_s": {}, "errors": []}
+    keys = ("crb_x_mm", "bcrb_x_mm", "crb_v_mm_s", "bcrb_v_mm_s")
     if opts.crb_frames == 0:
         info["errors"].append("skipped (--crb-frames 0)")
-        return info, None, None
+        return info, dict.fromkeys(keys)
     import json
 
     import h5py
@@ -212,11 +218,13 @@ def _bounds(opts: EvalOptions, manifest: dict[str, Any], entries: list[dict[str,
         builder = RigBuilder(manifest.get("config") or {})
     except (EpisodeRebuildError, MissionsError) as err:
         info["errors"].append(str(err))
-        return info, None, None
+        return info, dict.fromkeys(keys)
     info["errors"] += builder.notes
     prior = crb_mod.prior_information(list(tr.truth.values()))
     info["prior_std_m"] = np.sqrt(np.diag(np.linalg.inv(prior))).tolist()
-    crbs, bcrbs = [], []
+    v_prior = crb_mod.prior_information(list(tr.velocity.values()))
+    info["velocity_prior_std_m_s"] = np.sqrt(np.diag(np.linalg.inv(v_prior))).tolist()
+    crbs, bcrbs, crbs_v, bcrbs_v = [], [], [], []
     replayed: list[int] = []
     root = Path(opts.data)
     for e in entries:
@@ -240,30 +248,45 @@ def _bounds(opts: EvalOptions, manifest: dict[str, Any], entries: list[dict[str,
                         raise EpisodeRebuildError(
                             f"episode {index}: the frame rendered at its stored camera pose "
                             f"does not reproduce the stored frame (correlation {corr:.3f})")
-            b = crb_mod.trial_bound(rig, index, [float(tr.t[index][k]) for k in steps],
+            t = tr.t[index]
+            prev = [None if k == 0 else (float(t[k - 1]), None if poses is None else cams[k - 1])
+                    for k in steps]
+            b = crb_mod.trial_bound(rig, index, [float(t[k]) for k in steps],
                                     tuple(opts.crb_resolution) if opts.crb_resolution else None,
-                                    prior, poses)
+                                    prior, poses, prev, v_prior)
         except EpisodeRebuildError as err:
             info["errors"].append(str(err))
             continue
         info["per_trial_mm"][str(index)] = 1000 * b.crb_m if math.isfinite(b.crb_m) else None
         info["per_trial_bcrb_mm"][str(index)] = 1000 * b.bcrb_m if b.bcrb_m else None
+        info["per_trial_v_mm_s"][str(index)] = _finite_mm(b.crb_v_mps)
+        info["per_trial_bcrb_v_mm_s"][str(index)] = _finite_mm(b.bcrb_v_mps)
         if b.singular_frames:
             info["errors"].append(f"episode {index}: {b.singular_frames} frames with singular "
                                   "Fisher information (no relay wall in view)")
         crbs.append(b.crb_m)
         bcrbs.append(b.bcrb_m)
+        if b.crb_v_mps is not None:
+            crbs_v.append(b.crb_v_mps)
+        if b.bcrb_v_mps is not None:
+            bcrbs_v.append(b.bcrb_v_mps)
     info["camera_replayed"] = replayed
     if replayed:
         info["errors"].append(f"{len(replayed)} trials: the rebuilt camera trajectory differs "
                               "from the stored poses (the generator changed since); their "
                               "bound is evaluated at the stored poses, exposure metered on the "
                               "first stored step")
-    return info, mean_std(crbs, 1000.0), mean_std(bcrbs, 1000.0)
+    return info, dict(zip(keys, (mean_std(crbs, 1000.0), mean_std(bcrbs, 1000.0),
+                                 mean_std(crbs_v, 1000.0), mean_std(bcrbs_v, 1000.0)),
+                          strict=True))
+
+
+def _finite_mm(x: float | None) -> float | None:
+    return 1000.0 * x if x is not None and math.isfinite(x) else None
 
 
 def _document(opts, manifest, entries, errs, status, ckinfo, planes_used, motion_of,
-              crb_info, crb_stats, bcrb_stats, nv_given) -> dict[str, Any]:
+              crb_info, bound_stats, nv_given) -> dict[str, Any]:
     velocity = {"ours": "network", "ours_one_plane": "network", "ours_no_optimisation": "network",
                 "ours_paper_fusion": "network", "ours_no_tracking": "network",
                 "ours_no_velocity": "kalman", "room_centre": "zero", "room_prior": "zero",
@@ -303,8 +326,7 @@ def _document(opts, manifest, entries, errs, status, ckinfo, planes_used, motion
                           "rmse_v_mm_s": mean_std((t.rmse_v_mps for t in trials), 1000.0),
                           "crb_x_mm": mean_std(crb_sub)}
     steps = int(sum(int(e.get("steps", 0)) for e in entries))
-    return {"schema": schema.SCHEMA, "methods": out, "crb_x_mm": crb_stats,
-            "bcrb_x_mm": bcrb_stats, "crb": crb_info, "planes": planes, "motion": motion,
+    return {"schema": schema.SCHEMA, "methods": out, **bound_stats, "crb": crb_info, "planes": planes, "motion": motion,
             "data": {"root": str(opts.data), "episodes": len(entries), "steps": steps,
                      "seed": manifest.get("seed"), "scenario": manifest.get("scenario"),
                      "code_version": manifest.get("code_version"), "motions": counts,

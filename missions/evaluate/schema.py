@@ -6,7 +6,8 @@ Layout (``pathfinder eval --json``)::
      "methods": {NAME: {"rmse_x_mm": {"mean", "std", "n"}, "rmse_v_mm_s": {...} | null,
                         "ate_mm": {"mean", "std", "median", "p90", "n"}, "trials",
                         "per_trial_rmse_x_mm", "label", "group", "velocity", "status"}},
-     "crb_x_mm": {"mean", "std", "n"} | null, "bcrb_x_mm": ... | null, "crb": {...},
+     "crb_x_mm": {"mean", "std", "n"} | null, "bcrb_x_mm": ... | null,
+     "crb_v_mm_s": ... | null, "bcrb_v_mm_s": ... | null, "crb": {...},
      "planes": {"1": {...}, ..., "10": {...}}, "motion": {SUBSET: {...}},
      "data": {...}, "checkpoint": {...}, "targets": {...}, "seconds"}
 
@@ -77,6 +78,8 @@ def validate(doc: dict[str, Any]) -> dict[str, Any]:
         if key not in doc:
             raise SchemaError(f"lacks {key!r}")
         _stat(doc[key], key)
+    for key in ("crb_v_mm_s", "bcrb_v_mm_s"):  # added later: older documents lack them
+        _stat(doc.get(key), key)
     for k, v in (doc.get("planes") or {}).items():
         _stat(v.get("rmse_x_mm"), f"planes.{k}.rmse_x_mm")
     for k, v in (doc.get("motion") or {}).items():
@@ -116,6 +119,12 @@ def targets(doc: dict[str, Any]) -> dict[str, Any]:
     if bcrb and bcrb["mean"] > 0 and "best_baseline" in out:
         # how far any tracker could beat the best baseline here: one at the Bayesian bound
         out["best_baseline_over_bcrb"] = out["best_baseline_rmse_x_mm"] / bcrb["mean"]
+    still = _mean(doc, "room_centre", "rmse_v_mm_s")  # its velocity is zero: standing still
+    bcrb_v = doc.get("bcrb_v_mm_s")
+    if bcrb_v and still:
+        # How much better than "standing still" any estimator reading a frame pair could be:
+        # near 1, the velocity ablation has nothing to show on these data.
+        out["velocity_bcrb_over_standing_still"] = bcrb_v["mean"] / still
 
     def better(a: str, b: str) -> bool | None:
         x, y = _mean(doc, a), _mean(doc, b)

@@ -61,8 +61,11 @@ def table1(doc: dict[str, Any]) -> str:
                          f"{v} | {crb_cell} | {_ratio(m.get('rmse_x_mm'), crb)} |")
             first = False
     lines.append(f"| Physical limit | Bayesian bound (room prior) | "
-                 f"{_pm(doc.get('bcrb_x_mm'), 1)} | - | {crb_cell} | - |")
-    lines += ["", "† finite difference of the estimated positions (no velocity output)."]
+                 f"{_pm(doc.get('bcrb_x_mm'), 1)} | {_pm(doc.get('bcrb_v_mm_s'), 1)} ‡ | "
+                 f"{crb_cell} | - |")
+    lines += ["", "† finite difference of the estimated positions (no velocity output).",
+              ("‡ from each bound frame and the step before it (what a difference image "
+               "measures), with the room's priors of positions and velocities.")]
     notes = [f"- {name}: {m['status']}" for name, m in doc["methods"].items()
              if m.get("status", "ok") != "ok"]
     if notes:
@@ -123,6 +126,11 @@ def targets_lines(doc: dict[str, Any]) -> str:
             line += (f" (paired difference {p['mean_mm']:+.1f} ± {p['se_mm']:.1f} mm over "
                      f"{p['n']} trials: {'resolved' if p['resolved'] else 'within noise'})")
         out.append(line)
+        r = t.get("velocity_bcrb_over_standing_still")
+        if k == "with_velocity_better_than_without" and r is not None:
+            out.append(f"  (velocity's Bayesian bound from a frame pair: {r:.3f} of standing "
+                       f"still's RMSE_v: no estimator reading two frames can be more than "
+                       f"{100 * (1 - r):.1f} % better than answering zero here)")
     return "\n".join(out)
 
 

@@ -147,3 +147,46 @@ def test_linearised_estimator_is_unbiased_and_attains_the_bound(rig):
     sigma_mean = np.sqrt(np.diag(cov_bound) / n)
     assert np.all(np.abs(est.mean(0) - delta) < 4 * sigma_mean + 0.15 * np.abs(delta))
     assert np.trace(np.cov(est.T)) / np.trace(cov_bound) == pytest.approx(1.0, abs=0.2)
+
+
+def test_the_velocity_bound_of_a_frame_pair_is_the_two_position_bounds_over_the_step():
+    rng = np.random.default_rng(3)
+    A, B = rng.normal(size=(2, 2, 2))
+    F_now, F_prev = A @ A.T + np.eye(2), B @ B.T + 0.5 * np.eye(2)
+    dt = 0.5
+    expected = (np.trace(np.linalg.inv(F_now)) + np.trace(np.linalg.inv(F_prev))) / dt ** 2
+    assert crb.velocity_bound_sq(F_now, F_prev, dt) == pytest.approx(expected, rel=1e-9)
+    # Monte Carlo: position estimates with covariances F^-1 of X and X - V dt; their difference
+    # over dt is the efficient velocity estimator, whose error covariance has that trace
+    X, V = np.array([1.0, 2.0]), np.array([0.8, -0.3])
+    n = 20000
+    z_now = X + rng.multivariate_normal(np.zeros(2), np.linalg.inv(F_now), n)
+    z_prev = X - V * dt + rng.multivariate_normal(np.zeros(2), np.linalg.inv(F_prev), n)
+    err = (z_now - z_prev) / dt - V
+    assert np.mean(np.sum(err ** 2, axis=1)) == pytest.approx(expected, rel=0.03)
+
+
+def test_the_bayesian_velocity_bound_lies_between_the_data_and_the_prior():
+    F = np.diag([2.0, 0.5])
+    J_x, J_v = np.eye(2) / 1.2 ** 2, np.eye(2) / 0.8 ** 2
+    prior_only = float(np.trace(np.linalg.inv(J_v)))
+    b = crb.velocity_bound_sq(F, F, 0.5, J_x, J_v)
+    assert b < min(prior_only, crb.velocity_bound_sq(F, F, 0.5))
+    # frames with almost no information leave the prior of the velocities
+    tiny = 1e-6 * np.eye(2)
+    assert crb.velocity_bound_sq(tiny, tiny, 0.5, J_x, J_v) == pytest.approx(prior_only, rel=1e-4)
+    # a frame that sees nothing: no unbiased velocity at all, but the prior still bounds it
+    assert math.isinf(crb.velocity_bound_sq(F, np.zeros((2, 2)), 0.5))
+    assert crb.velocity_bound_sq(F, np.zeros((2, 2)), 0.5, J_x, J_v) <= prior_only
+    with pytest.raises(ValueError, match="dt must be positive"):
+        crb.velocity_bound_sq(F, F, 0.0)
+
+
+def test_a_trials_velocity_bound_is_the_rms_over_consecutive_pairs():
+    frames = tuple(crb.FrameFisher(t, np.zeros(2), np.eye(2) * (k + 1), 10, 0.01)
+                   for k, t in enumerate([0.0, 0.5, 1.5]))
+    trial = crb.TrialFisher(frames)
+    pairs = [crb.velocity_bound_sq(frames[1].fim, frames[0].fim, 0.5),
+             crb.velocity_bound_sq(frames[2].fim, frames[1].fim, 1.0)]
+    assert trial.velocity_crb_m_s == pytest.approx(math.sqrt(np.mean(pairs)))
+    assert math.isinf(crb.TrialFisher(frames[:1]).velocity_crb_m_s)

@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 
 from missions.evaluate import schema, table
-from missions.evaluate.crb import bayesian_bound, pick_times, prior_information
+from missions.evaluate.crb import (
+    bayesian_bound,
+    pick_times,
+    prior_information,
+    velocity_bounds,
+)
 from missions.evaluate.metrics import mean_std, method_summary, trial_errors
 
 
@@ -167,3 +172,28 @@ def test_planes_are_taken_in_the_networks_reading_order():
     assert reading_order(SimpleNamespace(opts=SimpleNamespace(plane_order="hidden_first"))) \
         == "hidden_first"
     assert reading_order(SimpleNamespace(opts=SimpleNamespace())) == "largest"
+
+
+def test_velocity_bounds_skip_frames_without_a_step_before_them():
+    F = [np.eye(2), 2 * np.eye(2), 4 * np.eye(2)]
+    prev = [None, np.eye(2), 2 * np.eye(2)]
+    crb, bcrb = velocity_bounds(F, prev, [math.nan, 0.5, 0.5])
+    # per pair (trace F^-1 + trace P^-1) / dt^2: (1 + 2) / 0.25 and (0.5 + 1) / 0.25
+    assert crb == pytest.approx(math.sqrt((12.0 + 6.0) / 2)) and bcrb is None
+    _, bcrb = velocity_bounds(F, prev, [math.nan, 0.5, 0.5], np.eye(2), np.eye(2))
+    assert bcrb < min(crb, math.sqrt(2.0))  # below the data's bound and the prior's
+    assert velocity_bounds(F[:1], [None], [math.nan]) == (None, None)
+
+
+def test_the_velocity_bound_is_set_against_standing_still():
+    doc = _doc()
+    doc["methods"]["room_centre"] = {**doc["methods"]["room_centre"],
+                                     "rmse_v_mm_s": {"mean": 1000.0, "std": 50.0}}
+    doc["bcrb_v_mm_s"] = {"mean": 990.0, "std": 10.0, "n": 2}
+    doc["targets"] = schema.targets(schema.validate(doc))
+    assert doc["targets"]["velocity_bcrb_over_standing_still"] == pytest.approx(0.99)
+    assert "more than 1.0 % better than answering zero" in table.targets_lines(doc)
+    assert "990.0 ± 10.0 ‡" in table.table1(doc)
+    doc["bcrb_v_mm_s"] = {"mean": "x", "std": 1.0}
+    with pytest.raises(schema.SchemaError, match="bcrb_v_mm_s.mean"):
+        schema.validate(doc)

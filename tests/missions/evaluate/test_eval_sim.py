@@ -87,6 +87,13 @@ def test_eval_reports_the_crb_beside_the_rmse(tiny, trained, tmp_path):
     assert len(per) == 2 and crb["mean"] == pytest.approx(np.mean(per))
     # the Bayesian bound with the room prior is tighter than the frame-wise bound
     assert doc["bcrb_x_mm"]["mean"] < crb["mean"]
+    # velocity: the frames after a trial's first step have a pair; the room's velocity prior
+    # bounds the Bayesian bound from above (a pair can only add information)
+    v, bv = doc["crb_v_mm_s"], doc["bcrb_v_mm_s"]
+    assert v["n"] == 2 and bv["n"] == 2 and bv["mean"] < v["mean"]
+    prior_rms = 1000 * math.hypot(*doc["crb"]["velocity_prior_std_m_s"])
+    assert bv["mean"] <= prior_rms * (1 + 1e-9)
+    assert "velocity_bcrb_over_standing_still" in doc["targets"]
     assert doc["targets"]["ours_over_crb"] == pytest.approx(
         doc["methods"]["ours"]["rmse_x_mm"]["mean"] / crb["mean"])
     # the full-frame baseline ran on the rendered frames
@@ -106,6 +113,9 @@ def test_crb_command(tiny, capsys):
         assert f["crb_mm"] == pytest.approx(1000 * math.sqrt(np.trace(np.linalg.inv(F))))
     rms = math.sqrt(np.mean([f["crb_mm"] ** 2 for f in frames]))
     assert doc["trial"]["crb_mm"] == pytest.approx(rms)
+    # the two-frame velocity bound: the two position bounds in quadrature over the 1 s step
+    assert doc["trial"]["velocity_crb_mm_s"] == pytest.approx(
+        math.hypot(frames[0]["crb_mm"], frames[1]["crb_mm"]) / 1.0)
     assert doc["trial"]["static_crb_mm"] < min(f["crb_mm"] for f in frames)
     assert main(["sim", "crb", "--scenario", scen, "--frames", "1", "--resolution", "32x24"]) == 0
     assert "trial: CRB" in capsys.readouterr().out
