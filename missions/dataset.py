@@ -330,24 +330,28 @@ def _relay_signal(rig: Any, t: float, by_plane: dict[int, list[float]]
 
 
 def render_episode(opts: GenerateOptions, index: int, base: Any | None = None,
-                   cache: _SceneCache | None = None) -> Any:
+                   cache: _SceneCache | None = None, budget: Any | None = None) -> Any:
     """Render episode ``index`` of the data set described by ``opts``: an ``EpisodeRecord``.
 
     An episode in which no step kept a plane, or whose path or trajectory cannot be drawn
     (e.g. a sweep that does not fit the room), is redrawn (new motion, person, path, trajectory
     and noise from ``(seed, index, attempt)``; same room), so it still depends on (seed,
-    index) only; ``meta.attempt`` and ``meta.redraws`` record it.
+    index) only; ``meta.attempt`` and ``meta.redraws`` record it. ``budget`` (a
+    ``missions.signal_budget.CellBudget``) takes the relay walls' error budget at the signal
+    probes of the episode's kept draw.
     """
     from sim.errors import SimError
 
     reasons: list[str] = []
     for attempt in range(MAX_ATTEMPTS):
         try:
-            record = _render_attempt(opts, index, attempt, base, cache)
+            record = _render_attempt(opts, index, attempt, base, cache, budget)
         except SimError as err:  # e.g. a sweep that does not fit this room's flight space
             reasons.append(str(err))
             continue
         if any(s.planes for s in record.steps):
+            if budget is not None:
+                budget.commit()
             if reasons:  # (absent when none: files of first draws stay as they were)
                 record.meta["redraws"] = reasons
             return record
@@ -358,7 +362,7 @@ def render_episode(opts: GenerateOptions, index: int, base: Any | None = None,
 
 
 def _render_attempt(opts: GenerateOptions, index: int, attempt: int, base: Any | None,
-                    cache: _SceneCache | None) -> Any:
+                    cache: _SceneCache | None, budget: Any | None = None) -> Any:
     from perception.nlos.data import EpisodeRecord, StepRecord
     from perception.planes.frontend import PlanesFrontend
     from perception.planes.options import DetectorOptions, PlanesOptions, RectifyOptions
@@ -398,6 +402,8 @@ def _render_attempt(opts: GenerateOptions, index: int, attempt: int, base: Any |
         input_encoding=col.encoding, gamma=col.gamma,
         vignetting_exponent=col.vignetting_exponent)
     frontend = PlanesFrontend(rig.rig, fe_opts)
+    if budget is not None:
+        budget.begin(frontend)
     drift = (VioLikeDrift(np.random.default_rng([opts.seed, POSE_NOISE_STREAM, index,
                                                   attempt]))
              if opts.pose_noise == "vio_like" else None)
@@ -434,6 +440,8 @@ def _render_attempt(opts: GenerateOptions, index: int, attempt: int, base: Any |
         if k in probes:
             a, b = _relay_signal(rig, packet.t, by_plane)
             sig, base_sum = sig + a, base_sum + b
+            if budget is not None:
+                budget.add(rig, frontend, result, pose)
         X = np.zeros(3)
         X[:2] = np.asarray(truth.person_position, float)[:2]
         V = np.zeros(3)

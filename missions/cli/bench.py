@@ -12,7 +12,8 @@ import json
 import sys
 
 #: Benchmark modules under ``missions.bench``.
-BENCHES: tuple[str, ...] = ("nlos", "planes", "sim", "transport", "vio", "fly", "planner", "model")
+BENCHES: tuple[str, ...] = ("nlos", "planes", "sim", "transport", "vio", "fly", "planner", "model",
+                            "signal")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

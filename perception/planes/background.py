@@ -71,6 +71,17 @@ class WallBackgrounds:
         self._walls[plane_id] = _Wall(acc, grid, float(t))
         return rel
 
+    def covered(self, plane_id: int, grid: WallGrid) -> NDArray[np.bool_]:
+        """Which pixels of ``grid`` have a background now (at least ``min_views`` of weight;
+        the decay to the next view's time not applied): where ``relative`` would be defined."""
+        wall = self._walls.get(plane_id)
+        if wall is None:
+            return np.zeros(grid.shape, bool)
+        acc = wall.acc
+        if wall.grid != grid:
+            acc, _ = place(acc, acc[..., -1] > 0, wall.grid.offset_in(grid), grid.shape)
+        return (acc[..., -1] >= self.options.min_views) & (acc[..., :-1] > 0).all(-1)
+
     def prune(self, t: float) -> None:
         """Drop the backgrounds of walls unseen for ``forget_after_s``."""
         limit = self.options.forget_after_s

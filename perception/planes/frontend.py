@@ -167,10 +167,7 @@ class PlanesFrontend:
                 planes.append(TrackedPlane(a.plane_id, a.detection, a.how))
                 continue
             if pyramid is None:
-                linear = to_linear(color.image, self._lut)
-                if self._flat is not None:
-                    np.multiply(linear, self._flat, out=linear)
-                pyramid = ImagePyramid(linear)
+                pyramid = ImagePyramid(self.linearise(color.image))
             track = self.tracker.tracks[a.plane_id]
             grid = self.rectifier.update_grid(track)
             image, valid = self.rectifier.rectify(track, grid, a.detection.mask, pyramid,
@@ -187,6 +184,33 @@ class PlanesFrontend:
         self._prev = {k: v for k, v in self._prev.items() if k in seen}
         self.backgrounds.prune(t)
         return PlanesResult(t, tuple(planes), tuple(patches), tuple(flags))
+
+    def linearise(self, image: NDArray[np.uint8]) -> F32:
+        """A colour frame's 8-bit codes as the linear, flat-fielded intensities the walls are
+        rectified from."""
+        return self.flat_field(to_linear(image, self._lut))
+
+    def flat_field(self, linear: F32) -> F32:
+        """Undo the colour camera's vignetting on a linear image, in place (when configured)."""
+        if self._flat is not None:
+            np.multiply(linear, self._flat, out=linear)
+        return linear
+
+    def rectify_onto(self, result: PlanesResult, linear: F32, pose: PoseEstimate
+                     ) -> dict[int, tuple[F32, NDArray[np.bool_]]]:
+        """Another linear image of the step ``result`` came from (e.g. a simulator's noise-free
+        render), rectified onto the same walls exactly as that step's patches were: plane ID
+        -> (image, valid). Call it before the next ``process``: it reads the live tracks."""
+        world_from_color = np.asarray(pose.world_from_body, float) @ self.rig.body_from_color
+        pyramid = ImagePyramid(np.asarray(linear, np.float32))
+        out = {}
+        for plane in result.planes:
+            if plane.grid is None or plane.plane_id not in self.tracker.tracks:
+                continue
+            out[plane.plane_id] = self.rectifier.rectify(
+                self.tracker.tracks[plane.plane_id], plane.grid, plane.detection.mask, pyramid,
+                world_from_color)
+        return out
 
     def _patch(self, pid: int, t: float, step: int, image: F32, valid: NDArray[np.bool_],
                grid: WallGrid, frame: F64, relative: F32) -> PlanePatch | None:

@@ -73,3 +73,23 @@ def test_unseen_walls_are_forgotten():
     assert len(bg) == 1
     with pytest.raises(pydantic.ValidationError, match="time_s"):
         BackgroundOptions(time_s=0.0)
+
+
+def test_covered_says_where_the_next_relative_change_is_defined():
+    rng = np.random.default_rng(1)
+    wall = _wall(rng, (6, 8))
+    grid = WallGrid(0, 8, 0, 6, 0.05)
+    full, half = np.ones((6, 8), bool), np.zeros((6, 8), bool)
+    half[:, :4] = True
+    bg = WallBackgrounds(BackgroundOptions(min_views=1.5))
+    assert not bg.covered(1, grid).any()  # an unknown wall
+    bg.relative(1, 0.0, wall, full, grid)
+    bg.relative(1, 0.1, wall, half, grid)
+    cov = bg.covered(1, grid)
+    assert cov[:, :4].all() and not cov[:, 4:].any()  # two views on the left half only
+    rel = bg.relative(1, 0.2, wall * 1.02, full, grid)
+    assert np.array_equal(np.all(rel != 0, -1), cov)
+    # in a grown frame the old pixels keep their place and the new ones have none
+    bigger = WallGrid(-2, 8, 0, 6, 0.05)
+    cov = bg.covered(1, bigger)
+    assert cov[:, 2:].all() and not cov[:, :2].any()

@@ -1,0 +1,143 @@
+"""The error budget of the relay walls' relative change: what the person changes, and what
+else does, on the cells of the walls MPP-T reads.
+
+At a simulated step the front-end rectifies the noisy colour frame and compares each wall
+with its causal running background (``PlanePatch.relative``, perception/planes/background.py).
+The simulator can also render the same step without noise, with and without the person, and
+the front-end rectifies those onto the same walls (``PlanesFrontend.rectify_onto``). On square
+wall cells of ``cell_m`` (in the wall's own frame, so a cell is the same piece of wall in
+every view) this gives, as RMS over the cells seen:
+
+- ``signal``: the person's true relative change, ``E_with / E_without - 1`` (noise-free);
+- ``sensor``: the error of the measured change against the true empty room at the same pose,
+  ``image / E_without - 1 - signal``: shot and read noise and 8-bit quantisation -- all an
+  observer who knew the empty room (the Cramer-Rao bound's observer, sim/crb.py) would face;
+- ``background``: the error of the pipeline's change, ``relative - signal``: what MPP-T
+  actually reads, beyond the person's effect;
+- ``nuisance``: the causal relative change of the noise-free empty room itself (a second
+  running background fed with ``E_without``): what the camera's motion alone makes of static
+  walls (their texture resampled from another viewpoint), with no person and no noise.
+
+A cell counts where it is covered to ``min_cover`` by pixels valid in all of them, with a
+background in both running backgrounds (the pipeline's marks none by a ``relative`` of 0). ``E`` is the sensor's noise-free
+linear signal (``SensorModel.signal``) flat-fielded as the front-end flat-fields the frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+TERMS: tuple[str, ...] = ("signal", "sensor", "background", "nuisance")
+
+
+def cell_means(image: NDArray, valid: NDArray[np.bool_], grid: Any, cell_px: int,
+               min_cover: float) -> tuple[F64, NDArray[np.int64], NDArray[np.int64]]:
+    """Means over ``cell_px`` square cells of a rectified image (channels averaged) where the
+    valid pixels cover at least ``min_cover`` of the cell: (means, v-cell, u-cell), the cell
+    indices counted on the wall's anchor (``WallGrid``), so the same in every view."""
+    a = np.asarray(image, np.float64)
+    if a.ndim == 3:
+        a = a.mean(-1)
+    rows, cols = a.shape
+    # the anchor's cell boundaries: u index c0 + j, v index r1 - 1 - i (row 0 is the top)
+    u = grid.c0 + np.arange(cols)
+    v = grid.r1 - 1 - np.arange(rows)
+    cu, cv = np.floor_divide(u, cell_px), np.floor_divide(v, cell_px)
+    key_u, inv_u = np.unique(cu, return_inverse=True)
+    key_v, inv_v = np.unique(cv, return_inverse=True)
+    idx = (inv_v[:, None] * len(key_u) + inv_u[None, :]).ravel()
+    w = np.asarray(valid, bool).ravel().astype(np.float64)
+    n = len(key_u) * len(key_v)
+    count = np.bincount(idx, w, n)
+    total = np.bincount(idx, a.ravel() * w, n)
+    keep = count >= min_cover * cell_px * cell_px
+    k = np.nonzero(keep)[0]
+    return total[k] / count[k], key_v[k // len(key_u)], key_u[k % len(key_u)]
+
+
+@dataclass
+class CellBudget:
+    """Accumulates the budget over simulated steps (see the module's doc)."""
+
+    cell_m: float = 0.25
+    min_cover: float = 0.8
+    #: Per term, the cell values of the committed episodes.
+    values: dict[str, list[float]] = field(default_factory=lambda: {t: [] for t in TERMS})
+    episodes: int = 0
+    _pending: dict[str, list[float]] = field(default_factory=dict, repr=False)
+    _empty: Any = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if not (self.cell_m > 0 and 0 < self.min_cover <= 1):
+            raise ValueError(f"need cell_m > 0 and 0 < min_cover <= 1, got {self.cell_m}, "
+                             f"{self.min_cover}")
+
+    def begin(self, frontend: Any) -> None:
+        """Start an episode (or a redraw of one): drop what was pending, new empty background."""
+        from perception.planes.background import WallBackgrounds
+
+        self._pending = {t: [] for t in TERMS}
+        self._empty = WallBackgrounds(frontend.options.background)
+
+    def commit(self) -> None:
+        """The episode was kept: its cells count."""
+        for t in TERMS:
+            self.values[t] += self._pending.get(t, [])
+        self._pending = {t: [] for t in TERMS}
+        self.episodes += 1
+
+    def add(self, rig: Any, frontend: Any, result: Any, pose: Any) -> None:
+        """The cells of one step: ``result`` is what ``frontend`` returned for ``rig``'s colour
+        frame at ``pose`` (call before the next step's ``process``)."""
+        if self._empty is None:
+            raise RuntimeError("CellBudget.add before begin")
+        t = float(result.t)
+        expected = {}
+        for person in (True, False):
+            rad = rig.view(t, "color", with_person=person).radiance
+            e = frontend.flat_field(np.array(rig.color_sensor.signal(rad), np.float32))
+            expected[person] = frontend.rectify_onto(result, e, pose)
+        planes = {p.plane_id: p for p in result.planes}
+        for patch in result.patches:
+            if patch.relative is None or patch.plane_id not in expected[False]:
+                continue
+            grid = planes[patch.plane_id].grid
+            with_p, v_w = expected[True][patch.plane_id]
+            empty, v_e = expected[False][patch.plane_id]
+            has_bg = self._empty.covered(patch.plane_id, grid)
+            nuisance = self._empty.relative(patch.plane_id, t, empty, v_e, grid)
+            # the pipeline marks "no background yet" by a relative change of exactly 0
+            ok = (patch.valid & v_w & v_e & has_bg & (empty.min(-1) > 0)
+                  & np.all(patch.relative != 0, -1))
+            if not ok.any():
+                continue
+            safe = np.where(empty > 0, empty, 1.0)
+            signal = with_p / safe - 1.0
+            terms = {"signal": signal, "sensor": patch.image / safe - 1.0 - signal,
+                     "background": patch.relative - signal, "nuisance": nuisance}
+            px = max(1, round(self.cell_m / grid.res))
+            for name, img in terms.items():
+                m, _, _ = cell_means(img, ok, grid, px, self.min_cover)
+                self._pending[name] += m.tolist()
+
+    def summary(self) -> dict[str, Any]:
+        """RMS of each term over the cells (None without cells), the two signal-to-error
+        ratios and the cell count."""
+        n = len(self.values["signal"])
+        rms = {t: (math.sqrt(float(np.mean(np.square(self.values[t])))) if n else None)
+               for t in TERMS}
+
+        def ratio(a: str, b: str) -> float | None:
+            return rms[a] / rms[b] if n and rms[b] else None
+
+        return {"cell_m": self.cell_m, "cells": n, "episodes": self.episodes,
+                **{f"{t}_rms": rms[t] for t in TERMS},
+                "snr_known_room": ratio("signal", "sensor"),
+                "snr_pipeline": ratio("signal", "background"),
+                "nuisance_over_sensor": ratio("nuisance", "sensor")}

@@ -1,0 +1,117 @@
+"""The relay walls' error budget (missions/signal_budget.py) and ``pathfinder bench signal``, on
+the tiny scene of the data-set tests."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from missions.cli.main import main
+from missions.signal_budget import CellBudget, cell_means
+from perception.planes.rectify import WallGrid
+
+TINY = re.search(r'TINY_SCENARIO = """(.*?)"""',
+                 (Path(__file__).resolve().parent / "test_dataset.py").read_text(),
+                 re.DOTALL).group(1)
+
+
+def test_cells_are_pieces_of_the_wall_whatever_the_grid():
+    # the wall's brightness is its anchor cell's index: two grids of the same wall (one grown
+    # by 3 columns to the left and 2 rows at the top) must give the same cell values
+    def wall(grid: WallGrid) -> np.ndarray:
+        rows, cols = grid.shape
+        v = grid.r1 - 1 - np.arange(rows)
+        u = grid.c0 + np.arange(cols)
+        return (np.floor_divide(v, 4)[:, None] * 100 + np.floor_divide(u, 4)[None, :]
+                ).astype(np.float32)
+
+    small = WallGrid(c0=0, c1=16, r0=0, r1=12, res=0.05)
+    big = WallGrid(c0=-3, c1=16, r0=0, r1=14, res=0.05)
+    out = {}
+    for g in (small, big):
+        m, cv, cu = cell_means(wall(g), np.ones(g.shape, bool), g, 4, 1.0)
+        assert np.array_equal(m, cv * 100.0 + cu)  # each cell is exactly one anchor cell
+        out[g] = set(zip(cv.tolist(), cu.tolist()))
+    assert out[small] <= out[big]
+    # partial cells: the grown grid's extra columns -3..-1 cover 3/4 of cell -1
+    _, _, cu = cell_means(wall(big), np.ones(big.shape, bool), big, 4, 0.7)
+    assert -1 in cu.tolist()
+    _, _, cu = cell_means(wall(big), np.ones(big.shape, bool), big, 4, 0.8)
+    assert -1 not in cu.tolist()
+    valid = np.ones(small.shape, bool)
+    valid[:, :2] = False  # half of the first column of cells
+    _, _, cu = cell_means(wall(small), valid, small, 4, 0.8)
+    assert 0 not in cu.tolist() and 1 in cu.tolist()
+
+
+def _budget(tmp_path: Path, pattern: str, steps: int = 6) -> dict:
+    from perception.planes.frontend import PlanesFrontend
+    from perception.planes.options import DetectorOptions, PlanesOptions
+    from perception.types import PoseEstimate
+    from sim.rig import SimRig
+    from sim.scenario import load_scenario
+
+    (tmp_path / "tiny.toml").write_text(TINY.replace("[trajectory]\n",
+                                                     f'[trajectory]\npattern = "{pattern}"\n'))
+    sc = load_scenario(str(tmp_path / "tiny.toml"))
+    d = sc.model_dump()
+    d["camera"]["color"].update(width=64, height=48)
+    rig = SimRig.from_scenario(sc.model_validate(d))
+    col = rig.sensor_options.color
+    fe = PlanesFrontend(rig.rig, PlanesOptions(
+        detector=DetectorOptions(kind="oracle", depth_source="depth_image"),
+        rectify={"resolution_m": 0.08}, input_encoding=col.encoding, gamma=col.gamma,
+        vignetting_exponent=col.vignetting_exponent))
+    budget = CellBudget(cell_m=0.16, min_cover=0.5)
+    budget.begin(fe)
+    try:
+        for k in range(steps):
+            packet, truth = rig.packet(k * 5, stereo=False)
+            pose = PoseEstimate(packet.t, truth.world_from_body, np.zeros(3), np.eye(6) * 1e-6)
+            budget.add(rig, fe, fe.process(packet.color, None, pose), pose)
+    finally:
+        rig.close()
+    budget.commit()
+    return budget.summary()
+
+
+def test_a_still_camera_sees_no_nuisance_but_the_sensor_noise(tmp_path):
+    s = _budget(tmp_path, "static")
+    assert s["cells"] > 0 and s["episodes"] == 1
+    # the same noise-free empty room from the same pose: its change is nothing at all
+    assert s["nuisance_rms"] < 1e-6
+    # the noisy frames differ from the noise-free room by the sensor noise, the person moves
+    assert s["sensor_rms"] > 1e-4 and s["signal_rms"] > 0
+    assert s["snr_known_room"] == pytest.approx(s["signal_rms"] / s["sensor_rms"])
+
+
+def test_a_moving_camera_resamples_the_walls(tmp_path):
+    s = _budget(tmp_path, "sweep_x")
+    assert s["cells"] > 0 and s["nuisance_rms"] > 1e-4
+
+
+def test_the_budget_needs_begin_and_sane_cells():
+    with pytest.raises(RuntimeError, match="before begin"):
+        CellBudget().add(None, None, None, None)
+    with pytest.raises(ValueError, match="cell_m"):
+        CellBudget(cell_m=0.0)
+    assert CellBudget().summary()["signal_rms"] is None  # no cells yet
+
+
+def test_bench_signal(tmp_path, capsys):
+    (tmp_path / "tiny.toml").write_text(TINY)
+    cfg = tmp_path / "gen.toml"
+    cfg.write_text(f'scenario = "{tmp_path / "tiny.toml"}"\nsteps = 6\nwidth = 64\n'
+                   'height = 48\nresolution_m = 0.08\nmin_plane_px = 8\n')
+    assert main(["bench", "signal", "--json", "--config", str(cfg), "--episodes", "1",
+                 "--cell-m", "0.16"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["episodes"] == 1 and len(doc["per_episode"]) == 1
+    assert doc["per_episode"][0]["cells"] == doc["cells"] > 0
+    assert doc["steps"] == 6 and doc["seed"] == 2000
+    assert main(["bench", "signal", "--config", str(cfg), "--episodes", "0"]) == 2
+    assert "--episodes must be at least 1" in capsys.readouterr().err
