@@ -31,11 +31,13 @@ exposure is treated as instantaneous.
 
 from __future__ import annotations
 
+import functools
 import inspect
 import itertools
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, cast, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -44,6 +46,7 @@ from perception.camera import PinholeCamera, StereoRig
 from perception.types import ColorFrame, ImuSample, PlaneTruth, SensorPacket, StereoFrame
 from sim.render import (
     CameraOptions,
+    DetailTextures,
     PersonGeometry,
     RadianceAtlas,
     SceneRenderer,
@@ -64,6 +67,7 @@ SENSOR_STREAM = 101
 CAMERA_INDEX = {"color": 0, "left": 1, "right": 2}
 
 
+@runtime_checkable
 class Transport(Protocol):
     """What the rig needs of the light transport (sim/transport.py)."""
 
@@ -161,13 +165,23 @@ class View:
 class SimRig:
     """Renders SensorPackets and their ground truth from a scene, a person and a pose source."""
 
-    def __init__(self, scene: Scene, transport: Transport, person: Person,
-                 pose_source: PoseSource, camera: CameraOptions | None = None,
+    def __init__(self, scene: Scene, transport: Transport | Callable[[], Transport],
+                 person: Person, pose_source: PoseSource, camera: CameraOptions | None = None,
                  sensor: SensorOptions | None = None, seed: int = 0,
                  imu: Callable[[float, float], Sequence[ImuSample]] | None = None,
                  renderer: SceneRenderer | None = None) -> None:
-        self.scene, self.transport, self.person, self.pose_source = (scene, transport, person,
-                                                                     pose_source)
+        """``transport`` is the light transport, or a function that builds it on first use
+        (:attr:`transport`; ``SimRig.from_scenario(lazy_transport=True)``): a rig that
+        renders no frames -- the parent's of a render process, with the fixed planner --
+        then never loads it (~3.5 s of CPU and ~220 MB for the default scenario)."""
+        self.scene, self.person, self.pose_source = scene, person, pose_source
+        self._transport: Transport | None = None
+        self._build_transport: Callable[[], Transport] | None = None
+        if callable(transport) and not isinstance(transport, Transport):
+            self._build_transport = transport
+        else:  # a transport (none is callable)
+            self._transport = cast(Transport, transport)
+        self._transport_lock = threading.Lock()
         self.camera_options = camera or CameraOptions()
         self.sensor_options = sensor or SensorOptions()
         self.seed = int(seed)
@@ -183,21 +197,6 @@ class SimRig:
         self.stereo_sensor = SensorModel(self.sensor_options.stereo, self.rig.left, channels=1)
         self.planes: dict[int, PlaneTruth] = scene.planes()
         self._background_atlas: dict[bool, RadianceAtlas] = {}
-        grids = getattr(transport, "grids", None)
-        #: Fine albedo-texture detail over the transport's texel grid (static per scene).
-        self.detail = detail_textures(scene.rects, grids) if grids else {}
-        try:
-            self._relay_kw = "relay" in inspect.signature(transport.radiance).parameters
-        except (TypeError, ValueError):
-            self._relay_kw = False
-        #: With the light transport's flat textures (sim/transport.py), frames read them in
-        #: place and the transport fills only the rects in view.
-        self.layout: TextureLayout | None = None
-        if grids and hasattr(transport, "radiance_flat") and hasattr(transport,
-                                                                     "background_flat"):
-            self.layout = TextureLayout.of(scene.rects, [(grids[r.name].rows,
-                                                          grids[r.name].cols)
-                                                         for r in scene.rects])
         self._parts: list[tuple[F64, NDArray[np.int64]]] | None = None
         if hasattr(person, "part_meshes") and hasattr(person, "part_transforms"):
             # Rigid parts placed per frame: far cheaper than re-meshing the union every frame,
@@ -205,12 +204,59 @@ class SimRig:
             self._parts = [(np.asarray(m.vertices, dtype=float), np.asarray(m.faces))
                            for m in person.part_meshes()]
 
+    # -- the light transport (and what the rig derives from it: on first use, see __init__)
+    @property
+    def transport(self) -> Transport:
+        """The light transport (built now if the rig was given a builder and this is its
+        first use)."""
+        if self._transport is None:
+            with self._transport_lock:  # the planner's threads and the render thread
+                if self._transport is None:
+                    assert self._build_transport is not None
+                    self._transport = self._build_transport()
+                    self._build_transport = None
+        return self._transport
+
+    @property
+    def transport_loaded(self) -> bool:
+        """Whether the light transport has been built (always, unless given a builder)."""
+        return self._transport is not None
+
+    @functools.cached_property
+    def detail(self) -> DetailTextures | dict[int, Any]:
+        """Fine albedo-texture detail over the transport's texel grid (static per scene)."""
+        grids = getattr(self.transport, "grids", None)
+        return detail_textures(self.scene.rects, grids) if grids else {}
+
+    @functools.cached_property
+    def layout(self) -> TextureLayout | None:
+        """The layout of the light transport's flat textures (sim/transport.py), if it has
+        them: frames then read them in place and the transport fills only the rects in
+        view."""
+        tr = self.transport
+        grids = getattr(tr, "grids", None)
+        if not grids or not hasattr(tr, "radiance_flat") or not hasattr(tr, "background_flat"):
+            return None
+        return TextureLayout.of(self.scene.rects, [(grids[r.name].rows, grids[r.name].cols)
+                                                   for r in self.scene.rects])
+
+    @functools.cached_property
+    def _relay_kw(self) -> bool:
+        """Whether the transport's ``radiance`` takes the relay walls in view."""
+        try:
+            return "relay" in inspect.signature(self.transport.radiance).parameters
+        except (TypeError, ValueError):
+            return False
+
     @classmethod
     def from_scenario(cls, scenario: Any, seed: int | None = None,
                       pose_source: PoseSource | None = None,
-                      transport: Transport | None = None) -> SimRig:
+                      transport: Transport | None = None,
+                      lazy_transport: bool = False) -> SimRig:
         """Build everything a scenario describes: scene, light transport, person and path,
-        camera trajectory (unless ``pose_source`` is given, e.g. the vehicle's) and IMU."""
+        camera trajectory (unless ``pose_source`` is given, e.g. the vehicle's) and IMU.
+        ``lazy_transport`` builds the light transport on first use instead (see
+        ``__init__``)."""
         # Imported here: the scenario machinery pulls in the whole generator.
         from sim import world
         from sim.imu import Imu
@@ -232,9 +278,11 @@ class SimRig:
         # generator's rng_for(seed, stream) draws
         imu = Imu(pose_source, scenario.imu,
                   int(world.rng_for(seed, world.STREAM_IMU).integers(2**63 - 1)))
-        if transport is None:
-            transport = LightTransport(scene, getattr(scenario, "transport", None))
-        return cls(scene, transport, person, pose_source, scenario.camera, scenario.sensor,
+        options = getattr(scenario, "transport", None)
+        built: Transport | Callable[[], Transport] = transport if transport is not None else (
+            functools.partial(LightTransport, scene, options) if lazy_transport
+            else LightTransport(scene, options))
+        return cls(scene, built, person, pose_source, scenario.camera, scenario.sensor,
                    seed, imu=imu.read)
 
     # -- timing

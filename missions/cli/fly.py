@@ -293,7 +293,9 @@ def fly(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
             if status is not None:
                 status.write("pathfinder fly: building the scene and its light transport...\n")
                 status.flush()
-            source = SimSource(scenario, vehicle, config.source)
+            # the parent's light transport: only the active planner uses it
+            source = SimSource(scenario, vehicle, config.source,
+                               preload_transport=config.planner.kind == "active")
             floor = FloorPlan.from_scene(source.sim_rig.scene)
         if ckpt is None:
             estimator: Any = NoNetwork()

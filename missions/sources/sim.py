@@ -34,7 +34,12 @@ core): the render thread then waits for the step's telemetry as before, sends th
 pose samples that arrived since its last request, and blocks in the pipe (the GIL released)
 until the frame comes back. The child builds its own rig from the same scenario while this
 process builds ``sim_rig`` (which the relay-wall planner uses: scene, transport, renderer,
-colour sensor); ``sim_rig``'s sensors mirror the child's exposures after every frame. The
+colour sensor); ``sim_rig``'s sensors mirror the child's exposures after every frame.
+``sim_rig``'s light transport is then built on first use (``SimRig.from_scenario(
+lazy_transport=True)``), or at once, beside the child's rig, with ``preload_transport`` (the
+relay-wall planner's flights): a fixed-planner flight never loads it (the default scenario's
+parent, at its first frame: 6.6-7.5 s of CPU and 543 MB instead of 10.3-11.3 s and 767 MB,
+``pathfinder fly --planner fixed --speed 4``). The
 frames are the same pixel for pixel either way (tests/missions/test_render_worker.py);
 ``last_render_s`` is the child's rendering time.
 
@@ -100,7 +105,8 @@ class SimSourceOptions(Options):
     #: perception_load 0.89-1.03 against 0.99-1.16; beside one busy process no difference;
     #: on a host overloaded by other work (load average 5-7) on lost (1.49 against 0.88).
     #: Costs: start-up 2-3 s longer (two rigs, partly overlapped), ~7 % more CPU in all (the
-    #: child's rig, pickling the frames), ~650 MB more memory. Off here (a library default:
+    #: child's rig, pickling the frames), ~650 MB more memory (less with the fixed planner,
+    #: whose flights leave out the parent's light transport). Off here (a library default:
     #: a source for a few frames need not start a process); on in ``pathfinder fly``'s
     #: configuration, whose flights it speeds up.
     render_process: bool = False
@@ -175,7 +181,10 @@ class SimSource:
     """Rendered camera steps of a scenario, driven by a vehicle's telemetry and IMU."""
 
     def __init__(self, scenario: Any, vehicle: Any, options: SimSourceOptions | None = None,
-                 rig: Any = None) -> None:
+                 rig: Any = None, preload_transport: bool = True) -> None:
+        """``preload_transport=False`` (with ``render_process``): leave ``sim_rig``'s light
+        transport to its first use, which only the relay-wall planner makes (see the module
+        docstring); rendering in this process always needs it at once."""
         from sim.rig import SimRig  # the scene generator and transport: only when simulating
 
         self.options = o = options or SimSourceOptions()
@@ -189,8 +198,10 @@ class SimSource:
             #: The simulator behind the source (scene, transport, person, sensors); with
             #: ``render_process`` it renders no frames and its sensors mirror the child's.
             self.sim_rig = rig if rig is not None else SimRig.from_scenario(
-                self.scenario, pose_source=self._poses)
+                self.scenario, pose_source=self._poses, lazy_transport=o.render_process)
             if self._worker is not None:
+                if preload_transport:
+                    self.sim_rig.transport  # noqa: B018 - built now, beside the child's rig
                 self._check_worker(self._worker.wait_ready())
         except BaseException:
             if self._worker is not None:

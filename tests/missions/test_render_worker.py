@@ -169,6 +169,41 @@ def test_the_rig_fingerprint_tells_rigs_that_render_differently_apart(pair):
         assert rig_fingerprint(other) != rig_fingerprint(ref.sim_rig), change
 
 
+def test_a_fixed_flights_parent_rig_never_loads_the_light_transport(pair, monkeypatch):
+    # with the render process the parent's rig renders no frames: only the relay-wall planner
+    # uses its transport (pathfinder fly preloads it for that planner alone)
+    import sim.transport
+
+    ref, proc = pair
+    assert proc.sim_rig.transport_loaded  # preload_transport's default: built at start-up
+    built = []
+
+    class Counted(sim.transport.LightTransport):
+        def __init__(self, *args, **kwargs) -> None:
+            built.append(args[0].name)
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(sim.transport, "LightTransport", Counted)  # this process's only
+    vehicle = ScriptedVehicle()
+    source = SimSource(_scenario(), vehicle, SimSourceOptions(
+        stereo_size=STEREO, render_process=True, warm_up=False), preload_transport=False)
+    try:  # the child's rig agreed with the parent's (rig_fingerprint), without its transport
+        source.start()
+        vehicle.fly_until(1.0, facing_yaw(source.sim_rig.scene))
+        source.read(0, full=False)
+        source.prefetch(1, full=True)
+        step = source.read(1, full=True)
+        assert step.packet.color is not None and source.sim_rig.color_sensor.metered
+        assert built == [] and not source.sim_rig.transport_loaded
+        # the active planner's first use builds it: the light of an eagerly built transport
+        person = source.sim_rig.person.pose(0.5)
+        np.testing.assert_array_equal(source.sim_rig.transport.radiance_flat(person),
+                                      ref.sim_rig.transport.radiance_flat(person))
+        assert built == [source.sim_rig.scene.name] and source.sim_rig.transport_loaded
+    finally:
+        source.close()
+
+
 def test_an_error_in_the_child_comes_back_with_its_text():
     worker = RenderWorker(None, 16)  # no scenario: the child's SimRig.from_scenario fails
     try:

@@ -237,6 +237,13 @@ SMALL = {
 }
 
 
+#: A coarse light transport: fast enough to build in a test.
+COARSE = {"patch_size": 0.6, "relay_texel": 0.1, "relay_sample": 0.2, "relay_indirect": 0.4,
+          "map_size": 12}
+#: Hovering 1.7 m in front of SMALL's facade, looking at it (body x along -y), door behind.
+FACING_FACADE = se3(so3_exp([0, 0, -np.pi / 2]), [2.0, 3.6, 1.4])
+
+
 class Standing:
     """The real articulated person (its capsules at t = 0), standing still at ``xy``."""
 
@@ -262,10 +269,8 @@ def small_world():
 
     scenario = Scenario.model_validate(SMALL)
     scene = build_scene(scenario)
-    transport = LightTransport(scene, TransportOptions(
-        patch_size=0.6, relay_texel=0.1, relay_sample=0.2, relay_indirect=0.4, map_size=12))
-    # hovering 1.7 m in front of the facade, looking at it (body x along -y), door behind
-    pose = StaticPose(se3(so3_exp([0, 0, -np.pi / 2]), [2.0, 3.6, 1.4]))
+    transport = LightTransport(scene, TransportOptions(**COARSE))
+    pose = StaticPose(FACING_FACADE)
     rig = SimRig.from_scenario(scenario, pose_source=pose, transport=transport)
     return rig, rig.person
 
@@ -351,3 +356,61 @@ def test_frames_read_the_transports_textures_of_the_rects_in_view_only(small_wor
                             None, rig.scene.ambient, grey=True)
     np.testing.assert_allclose(grey[..., 0], ref @ np.array([0.2126, 0.7152, 0.0722]),
                                rtol=1e-5, atol=1e-6)
+
+
+def test_a_lazy_transport_is_built_on_first_use_and_lights_the_scene_as_an_eager_one(
+        monkeypatch):
+    # the parent rig of a render process with the fixed planner renders no frames: it must
+    # not pay for the light transport, while a rig that does use it sees the same light
+    import sim.transport
+    from sim.scenario import Scenario
+    from sim.trajectory import StaticPose
+
+    scenario = Scenario.model_validate({**SMALL, "transport": COARSE})
+    eager = SimRig.from_scenario(scenario, pose_source=StaticPose(FACING_FACADE))
+    built = []
+
+    class Counted(sim.transport.LightTransport):
+        def __init__(self, *args, **kwargs) -> None:
+            built.append(args[0].name)
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(sim.transport, "LightTransport", Counted)
+    lazy = SimRig.from_scenario(scenario, pose_source=StaticPose(FACING_FACADE),
+                                lazy_transport=True)
+    try:
+        # what needs no light: the scene, its planes, the poses, the sensors, the truth
+        assert sorted(lazy.planes) == sorted(eager.planes)
+        np.testing.assert_array_equal(lazy.camera_poses(0.5)["color"],
+                                      eager.camera_poses(0.5)["color"])
+        lazy.reset()
+        assert lazy.static_truth() == eager.static_truth()
+        assert not lazy.transport_loaded and built == []
+        # the first frame builds it, once; its pixels are the eager rig's
+        lazy.reset()
+        eager.reset()
+        packet, truth = lazy.packet(3, stereo=False)
+        want, want_truth = eager.packet(3, stereo=False)
+        assert lazy.transport_loaded and built == [scenario.name]
+        np.testing.assert_array_equal(packet.color.image, want.color.image)
+        assert truth.exposure_s == want_truth.exposure_s
+        # the planner's use: the same textures, from the same (single) transport
+        person = lazy.person.pose(0.5)
+        relay = [r.name for r in lazy.scene.rects if r.relay]
+        np.testing.assert_array_equal(lazy.transport.radiance_flat(person, relay=relay),
+                                      eager.transport.radiance_flat(person, relay=relay))
+        assert lazy.detail.keys() == eager.detail.keys() and lazy.layout is not None
+        assert built == [scenario.name]
+    finally:
+        lazy.close()
+        eager.close()
+
+
+def test_a_transport_builder_is_told_from_a_transport():
+    scene = box_room()
+    person = WalkingPerson(np.array([3.0, 5.0]), np.array([0.5, 0.0]))
+    given = StandInTransport(scene)
+    assert SimRig(scene, given, person, Spin()).transport is given
+    rig = SimRig(scene, lambda: given, person, Spin())
+    assert not rig.transport_loaded
+    assert rig.transport is given and rig.transport_loaded
