@@ -121,6 +121,8 @@ class GenerateOptions(Options):
     max_planes: int = pydantic.Field(3, ge=1, le=64, description="patches kept per step")
     min_plane_px: int = pydantic.Field(32, ge=1, description="smallest patch side kept (px)")
     resolution_m: float = pydantic.Field(0.04, ge=0.005, le=0.2, description="wall pixel (m)")
+    #: Samples per wall pixel and axis in the rectification (perception RectifyOptions).
+    rectify_supersample: int = pydantic.Field(1, ge=1, le=4)
     episodes_per_scene: int = pydantic.Field(1, ge=1, le=100_000)
     pose_noise: Literal["none", "vio_like"] = "none"
     motion: MotionWeights = MotionWeights()
@@ -398,7 +400,8 @@ def _render_attempt(opts: GenerateOptions, index: int, attempt: int, base: Any |
     fe_opts = PlanesOptions(
         detector=DetectorOptions(kind="oracle" if opts.planes == "oracle" else "ransac",
                                  depth_source="depth_image"),
-        rectify=RectifyOptions(resolution_m=opts.resolution_m),
+        rectify=RectifyOptions(resolution_m=opts.resolution_m,
+                               supersample=opts.rectify_supersample),
         input_encoding=col.encoding, gamma=col.gamma,
         vignetting_exponent=col.vignetting_exponent)
     frontend = PlanesFrontend(rig.rig, fe_opts)
@@ -613,16 +616,19 @@ def manifest_config(opts: GenerateOptions, base: Any) -> dict[str, Any]:
             "scenario_name": base.name, "scenario_sha256": scenario_digest(base)}
 
 
-def _check_existing(out: Path, config: dict[str, Any]) -> None:
-    """Refuse to resume a data set made with other options, naming the options that differ."""
+def _check_existing(out: Path, config: dict[str, Any]) -> dict[str, Any]:
+    """Refuse to resume a data set made with other options, naming the options that differ;
+    returns the config to keep in its manifest (the one it was written with: options added to
+    the generator since then read as their defaults)."""
     from perception.nlos.data import MANIFEST, DatasetError, read_manifest
 
     if not (out / MANIFEST).is_file():
-        return
+        return config
     try:
-        old = read_manifest(out).get("config") or {}
+        written = read_manifest(out).get("config") or {}
     except DatasetError as err:
         raise DatasetGenerationError(str(err)) from None
+    old = {**GenerateOptions().model_dump(mode="json"), **written}
     differ = sorted(k for k in set(old) | set(config) if old.get(k) != config.get(k))
     if differ:
         shown = ", ".join(f"{k} ({old.get(k)!r} there, {config.get(k)!r} now)"
@@ -630,6 +636,7 @@ def _check_existing(out: Path, config: dict[str, Any]) -> None:
         raise DatasetGenerationError(
             f"{out}: was written with another generator config ({shown}); use the same "
             "options to resume, or another directory")
+    return written
 
 
 def generate(opts: GenerateOptions, episodes: int, out: str | Path, *, workers: int = 1,
@@ -644,8 +651,7 @@ def generate(opts: GenerateOptions, episodes: int, out: str | Path, *, workers: 
         raise DatasetGenerationError(f"--workers must be at least 1, got {workers}")
     base = load_base_scenario(opts)
     out = Path(out)
-    config = manifest_config(opts, base)
-    _check_existing(out, config)
+    config = _check_existing(out, manifest_config(opts, base))
     try:
         writer = DatasetWriter(out, scenario=base.name, seed=opts.seed, config=config,
                                compression=opts.compression, image_dtype=opts.image_dtype)

@@ -183,6 +183,10 @@ class RectifyOptions(Options):
     antialias: bool = True
     #: Erode the mask by this many (pyramid-level) pixels so no neighbour surface bleeds in.
     erode_px: int = Field(1, ge=0)
+    #: Samples per wall pixel along each axis, averaged (a box filter of the wall pixel): the
+    #: pyramid level alone leaves image pixels up to 2x finer than the sample spacing, and
+    #: their aliasing makes a static wall's brightness depend on the viewpoint.
+    supersample: int = Field(1, ge=1, le=4)
 
 
 class BackgroundOptions(Options):

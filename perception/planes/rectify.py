@@ -166,6 +166,7 @@ class WallRectifier:
         dist2 = x * x + y * y + z * z
         cos_max = np.float32(np.cos(np.radians(o.max_incidence_deg)))
         seen = (z > 1e-3) & (dot * dot > cos_max * cos_max * dist2)
+        ss = o.supersample
         level = self._level(z[seen]) if o.antialias else 0
         erode = o.erode_px * (2 ** level)
         # The mask is cropped to its box (grown by the erosion's reach, so eroding the crop is
@@ -189,10 +190,19 @@ class WallRectifier:
             return image, valid
         s = 2.0 ** -level
         P = np.array([[s, 0, 0], [0, s, 0], [0, 0, 1.0]])  # full-res -> level pixels
-        img = cv2.warpPerspective(pyramid.level(level), P @ H @ T, size,
+        # ss x ss samples per wall pixel, at the centres of its sub-pixels, then their mean: a
+        # box filter of the wall pixel on top of the level's blur (a finer level instead, as
+        # sharp as the samples, measured a smaller change of a static textured wall between
+        # views but is more sensitive to misalignment, which real poses have)
+        half = 0.5 / ss - 0.5
+        S = np.array([[1.0 / ss, 0, half], [0, 1.0 / ss, half], [0, 0, 1.0]])
+        # (replicated border: a wall pixel at the image's edge samples past the last pixel
+        # centre, and a constant 0 there would darken it)
+        img = cv2.warpPerspective(pyramid.level(level), P @ H @ T @ S,
+                                  (size[0] * ss, size[1] * ss),
                                   flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        img = img.reshape(r1 - r0, c1 - c0, -1)
+                                  borderMode=cv2.BORDER_REPLICATE)
+        img = img.reshape(r1 - r0, ss, c1 - c0, ss, -1).mean(axis=(1, 3), dtype=np.float32)
         img[~sub_valid] = 0
         image[r0:r1, c0:c1] = img
         valid[r0:r1, c0:c1] = sub_valid

@@ -276,6 +276,14 @@ def test_resuming_with_other_options_is_refused(serial, options, tmp_path):
         generate(options.model_copy(update={"steps": 4}), EPISODES, out, progress=False)
     with pytest.raises(DatasetGenerationError, match="seed"):
         generate(options.model_copy(update={"seed": 5}), EPISODES, out, progress=False)
+    with pytest.raises(DatasetGenerationError, match="rectify_supersample"):
+        generate(options.model_copy(update={"rectify_supersample": 2}), EPISODES, out,
+                 progress=False)
+    # a data set written before an option existed resumes with that option's default
+    manifest = out / "manifest.json"
+    doc = json.loads(manifest.read_text())
+    del doc["config"]["rectify_supersample"]
+    manifest.write_text(json.dumps(doc))
     # a damaged episode file is detected and regenerated on resume
     victim = out / "episodes" / "ep-000001.h5"
     victim.write_bytes(victim.read_bytes()[:-100])

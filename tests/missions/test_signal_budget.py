@@ -48,7 +48,7 @@ def test_cells_are_pieces_of_the_wall_whatever_the_grid():
     assert 0 not in cu.tolist() and 1 in cu.tolist()
 
 
-def _budget(tmp_path: Path, pattern: str, steps: int = 6) -> dict:
+def _budget(tmp_path: Path, pattern: str, steps: int = 6, supersample: int = 1) -> dict:
     from perception.planes.frontend import PlanesFrontend
     from perception.planes.options import DetectorOptions, PlanesOptions
     from perception.types import PoseEstimate
@@ -64,7 +64,7 @@ def _budget(tmp_path: Path, pattern: str, steps: int = 6) -> dict:
     col = rig.sensor_options.color
     fe = PlanesFrontend(rig.rig, PlanesOptions(
         detector=DetectorOptions(kind="oracle", depth_source="depth_image"),
-        rectify={"resolution_m": 0.08}, input_encoding=col.encoding, gamma=col.gamma,
+        rectify={"resolution_m": 0.08, "supersample": supersample}, input_encoding=col.encoding, gamma=col.gamma,
         vignetting_exponent=col.vignetting_exponent))
     budget = CellBudget(cell_m=0.16, min_cover=0.5)
     budget.begin(fe)

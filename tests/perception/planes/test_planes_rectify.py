@@ -141,3 +141,51 @@ def test_decoding_curves_and_grid_placement():
     img = np.arange(6, dtype=np.float32).reshape(2, 3, 1)
     out, ok = place(img, np.ones((2, 3), bool), (1, 2), (4, 6))
     assert out[1, 2, 0] == 0 and out[2, 4, 0] == 5 and ok.sum() == 6 and not ok[0].any()
+
+
+def _view_change(supersample: int, max_freq: float, noise: float = 1.0) -> float:
+    """Block-RMS (5 x 5 wall pixels) of a static, noise-free wall's relative change between
+    two views from different distances: what the rectification itself makes of the motion."""
+    fe = PlanesFrontend(RIG, PlanesOptions(detector=DetectorOptions(kind="oracle"),
+                                           rectify=RectifyOptions(resolution_m=RES,
+                                                                  supersample=supersample)))
+    poses = [body_pose(1.0, 2.0, 1.5, 92), body_pose(1.3, 2.6, 1.5, 88)]
+    for k, wb in enumerate(poses):
+        f = render_frame(SCENE, RIG, wb, t=0.5 * k, planes=PLANES, noise=noise, seed=k,
+                         max_freq=max_freq)
+        result = fe.process(f.color, None, pose_estimate(0.5 * k, wb))
+    (patch,) = _door(result)
+    grey, diff = patch.image.mean(-1), patch.diff.mean(-1)
+    rows, cols = (np.array(grey.shape) // 5) * 5
+    inner = cv2.erode(patch.valid.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+    v = inner[:rows, :cols].reshape(rows // 5, 5, cols // 5, 5).all(axis=(1, 3))
+
+    def blocks(a):
+        return a[:rows, :cols].reshape(rows // 5, 5, cols // 5, 5).mean(axis=(1, 3))[v]
+
+    prev = blocks(grey) - blocks(diff)
+    return float(np.sqrt(np.mean((blocks(diff) / prev) ** 2)))
+
+
+def test_supersampling_keeps_a_textured_walls_brightness_when_the_camera_moves():
+    # A fine texture (up to 14 cycles/m, near the 3 cm wall grid's Nyquist of 16.7): sampling
+    # it once per wall pixel aliases, and the aliases move with the viewpoint (measured: 0.79 %
+    # block RMS with one sample, 0.57 % with 2 x 2).
+    assert _view_change(2, 14.0) < 0.8 * _view_change(1, 14.0)
+
+
+def test_a_supersampled_rectification_keeps_a_uniform_wall_uniform():
+    wb = body_pose(1.0, 2.0, 1.5, 92)
+    f = render_frame(SCENE, RIG, wb, planes=PLANES, noise=0.0)
+    for ss in (1, 2, 3):
+        fe = PlanesFrontend(RIG, PlanesOptions(detector=DetectorOptions(kind="oracle"),
+                                               rectify=RectifyOptions(resolution_m=RES,
+                                                                      supersample=ss)))
+        pose = pose_estimate(0.0, wb)
+        result = fe.process(f.color, None, pose)
+        flat = np.full(f.color.image.shape, 0.37, np.float32)
+        out = fe.rectify_onto(result, flat, pose)
+        assert out and all(v.any() for _, v in out.values())
+        for image, valid in out.values():
+            np.testing.assert_allclose(image[valid], 0.37, rtol=1e-6)
+            assert not image[~valid].any()
