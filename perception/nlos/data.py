@@ -84,7 +84,14 @@ from perception.errors import InputError, PerceptionError
 from perception.files import atomic_write_text
 from perception.nlos.normalise import Normalisation
 from perception.nlos.options import NetOptions
-from perception.nlos.packing import PackedBatch, PlaneTokens, mpp_image, pack, patchify_patch
+from perception.nlos.packing import (
+    PackedBatch,
+    PlaneTokens,
+    dpp_image,
+    mpp_image,
+    pack,
+    patchify_patch,
+)
 from perception.nlos.selection import plane_order
 from perception.types import PlanePatch
 
@@ -696,14 +703,14 @@ def normalisation_from(ds: NlosStepDataset, relative_to_center: bool = False) ->
 def input_statistics(ds: NlosStepDataset, max_items: int = 64, seed: int = 0
                      ) -> dict[str, NDArray[np.float32]]:
     """Per-channel mean and std of MPP-T's input (``raw``: the image or its relative change,
-    per ``net.mpp_input``) and of the difference images, over valid pixels."""
+    per ``net.mpp_input``) and of DPP-T's (per ``net.dpp_input``), over valid pixels."""
     rng = np.random.default_rng(seed)
     picks = rng.choice(len(ds), size=min(max_items, len(ds)), replace=False)
     acc = {k: [] for k in ("raw", "diff")}
     for i in picks:
         for p in ds.read_planes(int(i)):
             acc["raw"].append(mpp_image(p, ds.net)[p.valid])
-            acc["diff"].append(p.diff[p.valid])
+            acc["diff"].append(dpp_image(p, ds.net)[p.valid])
     out = {}
     for k, v in acc.items():
         x = np.concatenate(v) if v else np.zeros((1, ds.net.channels), np.float32)

@@ -59,6 +59,10 @@ class NetOptions(Options):
     #: wall, normalised over the valid pixels; 0 = none). The person's effect is smooth over
     #: tens of centimetres, the pixel noise is not.
     relative_blur_m: float = pydantic.Field(0.0, ge=0.0)
+    #: What DPP-T reads: ``raw`` (the paper: the difference image, in linear intensity) or
+    #: ``relative`` (the difference over the previous view, ``diff / (image - diff)``; changes
+    #: beyond ``relative_clip`` read as 0): the wall's texture divided out, as for MPP-T.
+    dpp_input: Literal["raw", "relative"] = "raw"
 
     @pydantic.model_validator(mode="after")
     def _check(self) -> NetOptions:

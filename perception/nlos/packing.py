@@ -154,10 +154,23 @@ def mpp_image(patch, opts: NetOptions) -> NDArray[np.floating]:
     return rel
 
 
+def dpp_image(patch, opts: NetOptions) -> NDArray[np.floating]:
+    """What DPP-T reads of a ``PlanePatch``: its difference image or that over the previous
+    view (``opts.dpp_input``; changes beyond ``opts.relative_clip`` read as 0)."""
+    if opts.dpp_input == "raw":
+        return patch.diff
+    diff = np.asarray(patch.diff, np.float32)
+    prev = np.asarray(patch.image, np.float32) - diff
+    ok = prev > 0
+    rel = np.divide(diff, prev, out=np.zeros_like(diff), where=ok)
+    return np.where(np.abs(rel) <= opts.relative_clip, rel, np.float32(0))
+
+
 def patchify_patch(patch, opts: NetOptions) -> PlaneTokens:
-    """Patchify a ``perception.types.PlanePatch`` (MPP-T's input per ``opts.mpp_input``)."""
-    return patchify(mpp_image(patch, opts), patch.diff, patch.valid, patch.size_m, opts,
-                    patch.plane_id)
+    """Patchify a ``perception.types.PlanePatch`` (MPP-T's and DPP-T's inputs per
+    ``opts.mpp_input`` and ``opts.dpp_input``)."""
+    return patchify(mpp_image(patch, opts), dpp_image(patch, opts), patch.valid, patch.size_m,
+                    opts, patch.plane_id)
 
 
 @dataclass

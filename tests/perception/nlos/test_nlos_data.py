@@ -217,3 +217,20 @@ def test_relative_blur_keeps_a_smooth_change_and_suppresses_pixel_noise(tiny):
     err_raw = np.sqrt(np.mean(noise[inner] ** 2))
     assert err_blur < 0.2 * err_raw  # noise down by ~sqrt(4 pi sigma^2) = 10x at 3 px
     assert np.corrcoef(got[inner].ravel(), smooth[inner].ravel())[0, 1] > 0.95
+
+
+def test_a_relative_difference_divides_the_walls_texture_out(tiny):
+    from perception.nlos.packing import dpp_image, patchify_patch
+
+    rng = np.random.default_rng(4)
+    patch = _episode(0, [(40, 40)]).steps[0].planes[0]
+    prev = (0.05 + 0.5 * rng.random(patch.image.shape)).astype(np.float32)  # strong texture
+    change = np.full(prev.shape, 0.004, np.float32)
+    change[:4] = 0.3  # a mask edge, not the person
+    diff = prev * change
+    patch = dataclasses.replace(patch, image=prev + diff, diff=diff)
+    assert dpp_image(patch, tiny.net) is patch.diff  # the paper's DPP-T reads the difference
+    net = tiny.net.model_copy(update={"dpp_input": "relative", "relative_clip": 0.05})
+    got = dpp_image(patch, net)
+    assert (got[:4] == 0).all() and np.allclose(got[4:], 0.004, rtol=1e-4)
+    assert patchify_patch(patch, net).diff.shape[0] > 0
