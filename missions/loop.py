@@ -161,12 +161,15 @@ def rmse(a: F64, b: F64) -> float:
 
 def tracking_errors(series: _Series, centre_xy: F64 | None) -> dict[str, float]:
     """RMSE of position (mm) and velocity (mm/s) over the estimation steps that have both an
-    estimate and the truth, and of always answering the hidden space's centre (mm)."""
+    estimate and the truth, of always answering the hidden space's centre (mm) and of always
+    answering "standing still" (mm/s: the floor for the velocity)."""
     est, tru = np.array(series.estimate).reshape(-1, 4), np.array(series.truth).reshape(-1, 4)
     ok = np.all(np.isfinite(est), axis=1) & np.all(np.isfinite(tru), axis=1)
     out = {"rmse_x_mm": 1000 * rmse(est[ok, :2], tru[ok, :2]),
            "rmse_v_mm_s": 1000 * rmse(est[ok, 2:], tru[ok, 2:]),
-           "centre_rmse_x_mm": math.nan, "scored_steps": int(ok.sum())}
+           "centre_rmse_x_mm": math.nan,
+           "still_rmse_v_mm_s": 1000 * rmse(np.zeros((int(ok.sum()), 2)), tru[ok, 2:]),
+           "scored_steps": int(ok.sum())}
     if centre_xy is not None:
         c = np.broadcast_to(np.asarray(centre_xy, float), (int(ok.sum()), 2))
         out["centre_rmse_x_mm"] = 1000 * rmse(c, tru[ok, :2])

@@ -506,6 +506,7 @@ def _num(x: Any, digits: int = 1) -> str:
 FIGURES = (("rmse_x_mm", "position RMSE", "mm", 0),
            ("centre_rmse_x_mm", "room-centre RMSE (the floor to beat)", "mm", 0),
            ("rmse_v_mm_s", "velocity RMSE", "mm/s", 0),
+           ("still_rmse_v_mm_s", "standing-still velocity RMSE (its floor)", "mm/s", 0),
            ("duration_s", "flight duration", "s", 1),
            ("realtime_factor", "real-time factor", "x", 2),
            ("perception_load", "perception load", "wall s / camera s", 2),

@@ -136,7 +136,8 @@ def fly_once(args: argparse.Namespace) -> dict[str, Any]:
     keys = ("realtime_factor", "perception_load", "perception_cpu_load", "busy_fraction",
             "frames", "frames_skipped", "vio_stride", "estimation_steps", "estimates", "lag_s",
             "stage_ms", "step_cost_ms", "step_cpu_ms", "duration_s",
-            "wall_s", "vehicle_s", "rmse_x_mm", "rmse_v_mm_s", "centre_rmse_x_mm", "planner",
+            "wall_s", "vehicle_s", "rmse_x_mm", "rmse_v_mm_s", "centre_rmse_x_mm",
+            "still_rmse_v_mm_s", "planner",
             "walls_used", "vio")
     out = {k: s.get(k) for k in keys}
     out.update({"keeps_up": bool(keeps_up), "speed": args.speed,

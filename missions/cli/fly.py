@@ -47,8 +47,8 @@ from perception.nlos.checkpoints import DEFAULT_CHECKPOINT  # the default of --c
 #: The default mission.
 DEFAULT_MISSION = Path(__file__).resolve().parents[1] / "plans" / "default.plan"
 #: Figures ``--json`` always prints.
-JSON_KEYS = ("rmse_x_mm", "rmse_v_mm_s", "centre_rmse_x_mm", "duration_s", "realtime_factor",
-             "planner", "walls_used")
+JSON_KEYS = ("rmse_x_mm", "rmse_v_mm_s", "centre_rmse_x_mm", "still_rmse_v_mm_s",
+             "duration_s", "realtime_factor", "planner", "walls_used")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -344,7 +344,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"pathfinder fly: {summary['planner']} flight of {num('duration_s', '.1f')} s: "
               f"RMSE_x {num('rmse_x_mm', '.0f')} mm (room centre "
               f"{num('centre_rmse_x_mm', '.0f')} mm), RMSE_v {num('rmse_v_mm_s', '.0f')} "
-              f"mm/s, real-time factor {num('realtime_factor', '.2f')}"
+              f"mm/s (standing still {num('still_rmse_v_mm_s', '.0f')} mm/s), real-time factor {num('realtime_factor', '.2f')}"
               + ("" if (summary.get("run") or {}).get("nlos_network") != "absent" else
                  " (no NLOS network: no person estimate)")
               + f"; report in {Path(args.out) / 'report.html'}")

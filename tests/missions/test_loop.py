@@ -44,8 +44,8 @@ yaw_deg = 90
 [[items]]
 type = "land"
 """
-SUMMARY_KEYS = {"rmse_x_mm", "rmse_v_mm_s", "centre_rmse_x_mm", "duration_s",
-                "realtime_factor", "planner", "walls_used"}
+SUMMARY_KEYS = {"rmse_x_mm", "rmse_v_mm_s", "centre_rmse_x_mm", "still_rmse_v_mm_s",
+                "duration_s", "realtime_factor", "planner", "walls_used"}
 
 
 class Log:
@@ -136,6 +136,8 @@ def test_a_mission_flown_end_to_end(world):
     assert s["centre_rmse_x_mm"] == pytest.approx(
         1000 * rmse(np.broadcast_to(centre, (ok.sum(), 2)), truth[ok, :2]))
     assert s["rmse_x_mm"] == pytest.approx(1000 * rmse(est[ok, :2], truth[ok, :2]))
+    assert s["still_rmse_v_mm_s"] == pytest.approx(
+        1000 * np.sqrt(np.mean(np.sum(truth[ok, 2:] ** 2, axis=1))))
     assert set(s["walls_used"]) <= {int(k) for k in s["wall_steps"]}
     # VIO went back to the autopilot as external vision, where the vehicle was
     assert s["vio"]["odometry_sent"] > 0
