@@ -311,13 +311,12 @@ def _select(patches: Iterable[Any], k: int, min_px: int,
     return [ok[i] for i in order[:k]]
 
 
-def _relay_signal(rig: Any, t: float, by_plane: dict[int, list[float]]
+def _relay_signal(rig: Any, w: Any, wo: Any, by_plane: dict[int, list[float]]
                   ) -> tuple[float, float]:
-    """Sum of |L_with - L_without| and of L_without over the relay pixels in view at ``t``;
-    adds each relay plane's (sum |dL|, sum L, pixels) to ``by_plane``."""
+    """Sum of |L_with - L_without| and of L_without over the relay pixels in view, from the
+    noise-free colour views ``w`` (with the person) and ``wo`` (without); adds each relay
+    plane's (sum |dL|, sum L, pixels) to ``by_plane``."""
     relay = np.array([r.relay for r in rig.scene.rects] + [False, False])
-    w = rig.view(t, "color", with_person=True)
-    wo = rig.view(t, "color", with_person=False)
     m = relay[w.visibility.ids] & relay[wo.visibility.ids]
     d = np.abs(w.radiance - wo.radiance).sum(-1)
     L = wo.radiance.sum(-1)
@@ -441,10 +440,12 @@ def _render_attempt(opts: GenerateOptions, index: int, attempt: int, base: Any |
             level += float(np.sum(p.image[v], dtype=np.float64))
             diff_n += int(v.sum()) * p.diff.shape[-1]
         if k in probes:
-            a, b = _relay_signal(rig, packet.t, by_plane)
+            w = rig.view(packet.t, "color", with_person=True)
+            wo = rig.view(packet.t, "color", with_person=False)
+            a, b = _relay_signal(rig, w, wo, by_plane)
             sig, base_sum = sig + a, base_sum + b
             if budget is not None:
-                budget.add(rig, frontend, result, pose)
+                budget.add(rig.color_sensor, frontend, result, pose, w, wo)
         X = np.zeros(3)
         X[:2] = np.asarray(truth.person_position, float)[:2]
         V = np.zeros(3)

@@ -92,16 +92,18 @@ class CellBudget:
         self._pending = {t: [] for t in TERMS}
         self.episodes += 1
 
-    def add(self, rig: Any, frontend: Any, result: Any, pose: Any) -> None:
-        """The cells of one step: ``result`` is what ``frontend`` returned for ``rig``'s colour
-        frame at ``pose`` (call before the next step's ``process``)."""
+    def add(self, sensor: Any, frontend: Any, result: Any, pose: Any, with_person: Any,
+            without: Any) -> None:
+        """The cells of one step: ``result`` is what ``frontend`` returned for a simulated
+        colour frame at ``pose``, ``with_person`` and ``without`` the noise-free views of that
+        step (``SimRig.view``), ``sensor`` the colour camera's (call before the next step's
+        ``process``)."""
         if self._empty is None:
             raise RuntimeError("CellBudget.add before begin")
         t = float(result.t)
         expected = {}
-        for person in (True, False):
-            rad = rig.view(t, "color", with_person=person).radiance
-            e = frontend.flat_field(np.array(rig.color_sensor.signal(rad), np.float32))
+        for person, view in ((True, with_person), (False, without)):
+            e = frontend.flat_field(np.array(sensor.signal(view.radiance), np.float32))
             expected[person] = frontend.rectify_onto(result, e, pose)
         planes = {p.plane_id: p for p in result.planes}
         for patch in result.patches:

@@ -72,7 +72,9 @@ def _budget(tmp_path: Path, pattern: str, steps: int = 6, supersample: int = 1) 
         for k in range(steps):
             packet, truth = rig.packet(k * 5, stereo=False)
             pose = PoseEstimate(packet.t, truth.world_from_body, np.zeros(3), np.eye(6) * 1e-6)
-            budget.add(rig, fe, fe.process(packet.color, None, pose), pose)
+            budget.add(rig.color_sensor, fe, fe.process(packet.color, None, pose), pose,
+                       rig.view(packet.t, "color", with_person=True),
+                       rig.view(packet.t, "color", with_person=False))
     finally:
         rig.close()
     budget.commit()
@@ -96,7 +98,7 @@ def test_a_moving_camera_resamples_the_walls(tmp_path):
 
 def test_the_budget_needs_begin_and_sane_cells():
     with pytest.raises(RuntimeError, match="before begin"):
-        CellBudget().add(None, None, None, None)
+        CellBudget().add(None, None, None, None, None, None)
     with pytest.raises(ValueError, match="cell_m"):
         CellBudget(cell_m=0.0)
     assert CellBudget().summary()["signal_rms"] is None  # no cells yet
