@@ -121,8 +121,16 @@ def trial_bound(rig, episode: int, times: list[float], resolution: tuple[int, in
         else math.inf
     crb_v = bcrb_v = None
     if prev is not None:
-        prev_fims = [None if p is None else _frame(rig, float(p[0]), cam, first.exposure_s,
-                                                   p[1]).fim for p in prev]
+        # a step before a bound frame that is itself bound (adjacent picks) is not redone:
+        # a trial's camera is where the rig or its stored poses have it at that time
+        done = {float(t): F for t, F in zip(times, fims, strict=True)}
+
+        def fim_at(t: float, pose: NDArray | None) -> F64:
+            if t not in done:
+                done[t] = _frame(rig, t, cam, first.exposure_s, pose).fim
+            return done[t]
+
+        prev_fims = [None if p is None else fim_at(float(p[0]), p[1]) for p in prev]
         dts = [float(t) - (float(p[0]) if p is not None else math.nan)
                for t, p in zip(times, prev, strict=True)]
         crb_v, bcrb_v = velocity_bounds(fims, prev_fims, dts, prior_info, velocity_prior_info)

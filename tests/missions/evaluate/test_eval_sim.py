@@ -168,3 +168,23 @@ def test_a_frame_rendered_at_the_stored_pose_reproduces_the_stored_frame(tiny):
     turned[:3, :3] = turned[:3, :3] @ np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])  # yaw away
     assert frame_agreement(rig, float(t[1]), turned, frames[1]) < MIN_FRAME_AGREEMENT
     assert np.array_equal(rig.camera_poses(float(t[1]))["color"], own["color"])  # the rig's camera is restored
+
+
+def test_the_velocity_bound_reuses_a_bound_frame_as_the_step_before(tiny, monkeypatch):
+    from missions.evaluate import crb as crb_mod
+    from sim.crb import velocity_bound_sq
+
+    m = read_manifest(tiny["data"])
+    with h5py.File(tiny["data"] / "episodes" / "ep-000001.h5", "r") as f:
+        meta = json.loads(f.attrs["meta"])
+        t = f["steps/t"][:]
+    rig = RigBuilder(m["config"]).rig(1, meta)
+    times = [float(t[0]), float(t[1])]
+    calls = []
+    frame = crb_mod._frame
+    monkeypatch.setattr(crb_mod, "_frame", lambda *a: calls.append(a[1]) or frame(*a))
+    b = crb_mod.trial_bound(rig, 1, times, (32, 24), prev=[None, (times[0], None)])
+    # the metering frame at t = 0 and the two bound frames; the step before t1 is t0's
+    assert calls == [0.0, *times]
+    dt = times[1] - times[0]
+    assert b.crb_v_mps == pytest.approx(math.sqrt(velocity_bound_sq(b.fims[1], b.fims[0], dt)))
