@@ -123,6 +123,8 @@ class GenerateOptions(Options):
     resolution_m: float = pydantic.Field(0.04, ge=0.005, le=0.2, description="wall pixel (m)")
     #: Samples per wall pixel and axis in the rectification (perception RectifyOptions).
     rectify_supersample: int = pydantic.Field(1, ge=1, le=4)
+    #: Each wall's view registered to its background (perception RegistrationOptions).
+    register_walls: bool = True
     episodes_per_scene: int = pydantic.Field(1, ge=1, le=100_000)
     pose_noise: Literal["none", "vio_like"] = "none"
     motion: MotionWeights = MotionWeights()
@@ -366,7 +368,8 @@ def _render_attempt(opts: GenerateOptions, index: int, attempt: int, base: Any |
                     cache: _SceneCache | None, budget: Any | None = None) -> Any:
     from perception.nlos.data import EpisodeRecord, StepRecord
     from perception.planes.frontend import PlanesFrontend
-    from perception.planes.options import DetectorOptions, PlanesOptions, RectifyOptions
+    from perception.planes.options import (DetectorOptions, PlanesOptions, RectifyOptions,
+                                           RegistrationOptions)
     from perception.types import PoseEstimate
     from sim import world
     from sim.paths import make_path
@@ -401,6 +404,7 @@ def _render_attempt(opts: GenerateOptions, index: int, attempt: int, base: Any |
                                  depth_source="depth_image"),
         rectify=RectifyOptions(resolution_m=opts.resolution_m,
                                supersample=opts.rectify_supersample),
+        registration=RegistrationOptions(enabled=opts.register_walls),
         input_encoding=col.encoding, gamma=col.gamma,
         vignetting_exponent=col.vignetting_exponent)
     frontend = PlanesFrontend(rig.rig, fe_opts)
@@ -617,6 +621,10 @@ def manifest_config(opts: GenerateOptions, base: Any) -> dict[str, Any]:
             "scenario_name": base.name, "scenario_sha256": scenario_digest(base)}
 
 
+#: Options added with a default other than what data sets written before them did.
+_BEFORE_ADDED: dict[str, Any] = {"register_walls": False}
+
+
 def _check_existing(out: Path, config: dict[str, Any]) -> dict[str, Any]:
     """Refuse to resume a data set made with other options, naming the options that differ;
     returns the config to keep in its manifest (the one it was written with: options added to
@@ -629,7 +637,7 @@ def _check_existing(out: Path, config: dict[str, Any]) -> dict[str, Any]:
         written = read_manifest(out).get("config") or {}
     except DatasetError as err:
         raise DatasetGenerationError(str(err)) from None
-    old = {**GenerateOptions().model_dump(mode="json"), **written}
+    old = {**GenerateOptions().model_dump(mode="json"), **_BEFORE_ADDED, **written}
     differ = sorted(k for k in set(old) | set(config) if old.get(k) != config.get(k))
     if differ:
         shown = ", ".join(f"{k} ({old.get(k)!r} there, {config.get(k)!r} now)"

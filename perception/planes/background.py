@@ -49,6 +49,9 @@ class WallBackgrounds:
     def __len__(self) -> int:
         return len(self._walls)
 
+    def __contains__(self, plane_id: object) -> bool:
+        return plane_id in self._walls
+
     def relative(self, plane_id: int, t: float, image: F32, valid: NDArray[np.bool_],
                  grid: WallGrid) -> F32:
         """``image / background - 1`` against the wall's earlier views (0 where it has too
@@ -70,6 +73,21 @@ class WallBackgrounds:
         acc[..., -1] += valid
         self._walls[plane_id] = _Wall(acc, grid, float(t))
         return rel
+
+    def mean(self, plane_id: int, grid: WallGrid) -> tuple[F32, NDArray[np.bool_]] | None:
+        """The wall's background on ``grid`` and where it has any view (registration's
+        reference: one view is enough to align to); None before the wall's first view."""
+        wall = self._walls.get(plane_id)
+        if wall is None:
+            return None
+        acc = wall.acc
+        if wall.grid != grid:
+            acc, _ = place(acc, acc[..., -1] > 0, wall.grid.offset_in(grid), grid.shape)
+        weight = acc[..., -1]
+        seen = weight > 0
+        out = np.zeros(acc.shape[:2] + (acc.shape[2] - 1,), np.float32)
+        out[seen] = acc[seen, :-1] / weight[seen, None]
+        return out, seen
 
     def covered(self, plane_id: int, grid: WallGrid) -> NDArray[np.bool_]:
         """Which pixels of ``grid`` have a background now (at least ``min_views`` of weight;

@@ -37,6 +37,7 @@ from perception.planes.difference import decode_lut, difference, place, to_linea
 from perception.planes.options import PlanesOptions
 from perception.planes.oracle import OraclePlaneDetector
 from perception.planes.rectify import ImagePyramid, WallGrid, WallRectifier, world_from_plane
+from perception.planes.register import register, trusted_shift
 from perception.planes.track import PlaneTracker
 from perception.planes.validate import check_color, check_detections, check_pose, check_stereo
 from perception.types import ColorFrame, PlanePatch, PoseEstimate, SensorPacket, StereoFrame
@@ -58,6 +59,8 @@ class TrackedPlane:
     world_from_plane: F64 | None = None
     image_from_rect: F64 | None = None
     grid: WallGrid | None = None
+    #: The registration's shift (rectified pixels, col and row) the wall was sampled with.
+    shift_px: tuple[float, float] = (0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -110,6 +113,7 @@ class PlanesFrontend:
             self._flat = np.repeat((gain / gain.max()).astype(np.float32)[..., None], 3, -1)
         self._prev: dict[int, _Previous] = {}
         self.backgrounds = WallBackgrounds(options.background)
+        self._shifts: dict[int, tuple[float, float]] = {}  # each wall's last registration
         self._last_t: float | None = None
         self._step = -1
 
@@ -172,9 +176,14 @@ class PlanesFrontend:
             grid = self.rectifier.update_grid(track)
             image, valid = self.rectifier.rectify(track, grid, a.detection.mask, pyramid,
                                                   world_from_color)
+            shift = self._registration(a.plane_id, image, valid, grid)
+            if shift is not None:  # sampled again, once, with the pose's error corrected
+                image, valid = self.rectifier.rectify(track, grid, a.detection.mask, pyramid,
+                                                      world_from_color, shift)
+            shift = shift or (0.0, 0.0)
             frame = world_from_plane(track, grid)
-            H = self.rectifier.homography(track, grid, world_from_color)
-            planes.append(TrackedPlane(a.plane_id, a.detection, a.how, frame, H, grid))
+            H = self.rectifier.homography(track, grid, world_from_color, shift)
+            planes.append(TrackedPlane(a.plane_id, a.detection, a.how, frame, H, grid, shift))
             relative = self.backgrounds.relative(a.plane_id, t, image, valid, grid)
             patch = self._patch(a.plane_id, t, step, image, valid, grid, frame, relative)
             if patch is not None:
@@ -183,6 +192,7 @@ class PlanesFrontend:
         seen = {p.plane_id for p in planes} if healthy else set()
         self._prev = {k: v for k, v in self._prev.items() if k in seen}
         self.backgrounds.prune(t)
+        self._shifts = {k: v for k, v in self._shifts.items() if k in self.backgrounds}
         return PlanesResult(t, tuple(planes), tuple(patches), tuple(flags))
 
     def linearise(self, image: NDArray[np.uint8]) -> F32:
@@ -209,8 +219,23 @@ class PlanesFrontend:
                 continue
             out[plane.plane_id] = self.rectifier.rectify(
                 self.tracker.tracks[plane.plane_id], plane.grid, plane.detection.mask, pyramid,
-                world_from_color)
+                world_from_color, plane.shift_px)
         return out
+
+    def _registration(self, pid: int, image: F32, valid: NDArray[np.bool_], grid: WallGrid
+                      ) -> tuple[float, float] | None:
+        """The shift that aligns this view of wall ``pid`` to its background (None: not
+        registered -- off, no background yet, or not trusted)."""
+        if not self.options.registration.enabled:
+            return None
+        ref = self.backgrounds.mean(pid, grid)
+        if ref is None:
+            return None
+        o = self.options.registration
+        last = self._shifts.get(pid, (0.0, 0.0))
+        shift = trusted_shift(register(image, valid, ref[0], ref[1], o, last), o)
+        self._shifts[pid] = shift or (0.0, 0.0)
+        return shift
 
     def _patch(self, pid: int, t: float, step: int, image: F32, valid: NDArray[np.bool_],
                grid: WallGrid, frame: F64, relative: F32) -> PlanePatch | None:

@@ -189,6 +189,35 @@ class RectifyOptions(Options):
     supersample: int = Field(1, ge=1, le=4)
 
 
+class RegistrationOptions(Options):
+    """Each wall's view aligned to its running background before it is compared with it
+    (``perception.planes.register``: the VIO pose's drift, measured on the wall's texture)."""
+
+    enabled: bool = True
+    #: Largest shift trusted (rectified pixels); beyond it the view is left as rectified.
+    max_shift_px: float = Field(8.0, gt=0.0)
+    #: Smaller shifts are left alone: within ECC's own bias (its bilinear warp pulls a
+    #: fractional shift up to ~0.05 px towards the half pixel), so exact poses stay exact.
+    min_shift_px: float = Field(0.1, ge=0.0)
+    #: Pixels the view and the background must share.
+    min_pixels: int = Field(400, ge=16)
+    #: Normalised correlation the aligned view must reach (below: too little texture).
+    min_correlation: float = Field(0.8, ge=0.0, le=1.0)
+    iterations: int = Field(30, ge=1)
+    epsilon: float = Field(1e-4, gt=0.0)
+    #: ECC's Gaussian pre-filter (odd size in pixels; 1: none).
+    blur_px: int = Field(3, ge=1)
+
+    @model_validator(mode="after")
+    def _odd(self) -> RegistrationOptions:
+        if self.min_shift_px >= self.max_shift_px:
+            raise ValueError("min_shift_px must be below max_shift_px")
+        if self.blur_px % 2 == 0:
+            raise ValueError(f"blur_px must be odd (a Gaussian kernel's size), got "
+                             f"{self.blur_px}")
+        return self
+
+
 class BackgroundOptions(Options):
     """The running background of each wall (``relative`` of the patches)."""
 
@@ -210,6 +239,8 @@ class PlanesOptions(Options):
     rectify: RectifyOptions = RectifyOptions()
     #: Each wall's running background, for the patches' ``relative`` change.
     background: BackgroundOptions = BackgroundOptions()
+    #: Each view aligned to that background before it is compared with it.
+    registration: RegistrationOptions = RegistrationOptions()
     #: How the colour frame's 8-bit values encode intensity: undone to linear [0, 1].
     input_encoding: Literal["srgb", "gamma", "linear"] = "srgb"
     gamma: float = Field(2.2, gt=0.0)

@@ -131,22 +131,25 @@ class WallRectifier:
         self.grids[track.plane_id] = grid
         return grid
 
-    def homography(self, track: Track, grid: WallGrid, world_from_color: F64) -> F64:
+    def homography(self, track: Track, grid: WallGrid, world_from_color: F64,
+                   shift_px: tuple[float, float] = (0.0, 0.0)) -> F64:
         """3x3 map from rectified pixels to colour-image pixels (full resolution)."""
         M = se3_inv(world_from_color) @ world_from_plane(track, grid)
         A = M[:3][:, [0, 1, 3]]
-        return self.color.K @ A @ rect_to_plane(grid)
+        return self.color.K @ A @ rect_to_plane(grid) @ _shift(shift_px)
 
     def rectify(self, track: Track, grid: WallGrid, mask: BoolImage, pyramid: ImagePyramid,
-                world_from_color: F64) -> tuple[F32, BoolImage]:
+                world_from_color: F64, shift_px: tuple[float, float] = (0.0, 0.0)
+                ) -> tuple[F32, BoolImage]:
         """The wall's rectified linear image (rows, cols, 3; zero off the mask) and which of
-        its pixels the frame sees on the wall."""
+        its pixels the frame sees on the wall. ``shift_px`` (col, row) samples each wall pixel
+        that far along the grid (a registration's correction of the pose)."""
         o = self.options
         rows, cols = grid.shape
         image = np.zeros((rows, cols, pyramid.channels), np.float32)
         valid = np.zeros((rows, cols), bool)
         M = se3_inv(world_from_color) @ world_from_plane(track, grid)
-        A = M[:3][:, [0, 1, 3]] @ rect_to_plane(grid)          # rect pixel -> camera point
+        A = M[:3][:, [0, 1, 3]] @ rect_to_plane(grid) @ _shift(shift_px)  # rect px -> camera
         H = self.color.K @ A
         box = _mask_box(mask)
         region = _rect_region(H, A, box, rows, cols) if box is not None else None
@@ -220,6 +223,11 @@ class WallRectifier:
         z_med = float(np.median(z_seen[::max(1, len(z_seen) // 4000)]))
         ratio = f * self.options.resolution_m / z_med
         return int(np.clip(np.floor(np.log2(max(ratio, 1.0))), 0, 3))
+
+
+def _shift(shift_px: tuple[float, float]) -> F64:
+    """3x3 translation of rectified pixels by (col, row)."""
+    return np.array([[1.0, 0.0, shift_px[0]], [0.0, 1.0, shift_px[1]], [0.0, 0.0, 1.0]])
 
 
 def _mask_box(mask: BoolImage) -> tuple[int, int, int, int] | None:

@@ -283,6 +283,13 @@ def test_resuming_with_other_options_is_refused(serial, options, tmp_path):
     manifest = out / "manifest.json"
     doc = json.loads(manifest.read_text())
     del doc["config"]["rectify_supersample"]
+    # ... except where older data sets were made otherwise: before wall registration existed
+    # they were made without it, and a resume with it would mix the two
+    del doc["config"]["register_walls"]
+    manifest.write_text(json.dumps(doc))
+    with pytest.raises(DatasetGenerationError, match="register_walls"):
+        generate(options, EPISODES, out, progress=False)
+    doc["config"]["register_walls"] = True
     manifest.write_text(json.dumps(doc))
     # a damaged episode file is detected and regenerated on resume
     victim = out / "episodes" / "ep-000001.h5"

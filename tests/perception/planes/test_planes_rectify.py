@@ -7,7 +7,8 @@ from planes_synth import body_pose, hall_scene, make_rig, pose_estimate, render_
 
 from perception.planes.difference import decode_lut, place
 from perception.planes.frontend import PlanesFrontend
-from perception.planes.options import DetectorOptions, PlanesOptions, RectifyOptions
+from perception.planes.options import (DetectorOptions, PlanesOptions, RectifyOptions,
+                                       RegistrationOptions)
 from perception.types import ColorFrame
 
 SCENE = hall_scene()
@@ -16,9 +17,12 @@ RIG = make_rig((160, 120), (320, 240))
 RES = 0.03
 
 
-def _frontend(res=RES):
-    return PlanesFrontend(RIG, PlanesOptions(detector=DetectorOptions(kind="oracle"),
-                                             rectify=RectifyOptions(resolution_m=res)))
+def _frontend(res=RES, register=False):
+    # Registration off by default here: these tests are of the rectifier's geometry, which
+    # registration would otherwise correct (tests/perception/planes/test_planes_register.py).
+    return PlanesFrontend(RIG, PlanesOptions(
+        detector=DetectorOptions(kind="oracle"), rectify=RectifyOptions(resolution_m=res),
+        registration=RegistrationOptions(enabled=register)))
 
 
 def _door(result):
@@ -41,8 +45,8 @@ def _shift(a, b, valid):
     return float(np.linalg.norm(np.linalg.solve(M, -np.array([gx @ e, gy @ e]))))
 
 
-def _two_views(pose_error=None):
-    fe = _frontend()
+def _two_views(pose_error=None, register=False):
+    fe = _frontend(register=register)
     poses = [body_pose(1.0, 2.0, 1.5, 92), body_pose(1.4, 2.4, 1.6, 84, 3, 2)]
     out = []
     for k, wb in enumerate(poses):
