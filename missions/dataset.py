@@ -33,7 +33,8 @@ Choices the paper leaves open (written down):
   sees it as the camera space), where the world generator guarantees the person is hidden.
 - VIO is not run: rectification uses the ground-truth body pose, or (``pose_noise =
   "vio_like"``) the truth with a VIO-like drift (a random walk of 0.1 deg and 5 mm + 1 % of the
-  distance flown per kept step, the planes benchmark's model), recorded per episode.
+  distance flown per kept step, the planes benchmark's model), recorded per episode; each
+  wall's view is then registered to its background as in flight (``register_walls``).
 - Scene reuse: the light transport's per-scene set-up (tens of seconds) dwarfs an episode's
   frames, so ``episodes_per_scene > 1`` shares one room (same layout, materials and lights;
   new person, path, trajectory and noise) between consecutive episode indices -- a documented

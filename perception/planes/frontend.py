@@ -1,4 +1,4 @@
-"""The relay-wall front-end: detect -> track -> rectify -> difference, one frame per call.
+"""The relay-wall front-end: detect -> track -> rectify -> register -> difference, per frame.
 
 ``PlanesFrontend.process(color, stereo, pose)`` returns a :class:`PlanesResult`: the walls in
 view with their persistent IDs and, for every wall seen in this step and the previous one,
@@ -8,6 +8,10 @@ size in metres and pixels).
 Choices where the paper is silent:
 - a patch needs the previous step: ``diff`` spans exactly one call; a wall not seen in the
   previous call restarts (no patch this step) rather than differencing across a gap;
+- each view is registered to its wall's running background before anything is compared
+  (``perception.planes.register``; ``PlanesOptions.registration``): the shift found is folded
+  into the rectifying homography and the wall sampled once more, so ``image``, ``diff`` and
+  ``relative`` all see the corrected alignment (``TrackedPlane.shift_px`` records it);
 - intensities are linear (the sensor's sRGB/gamma curve undone) and, with
   ``vignetting_exponent``, flat-fielded;
 - ``image`` is masked by the current visibility; ``valid`` marks pixels seen in both steps
