@@ -93,3 +93,20 @@ def test_covered_says_where_the_next_relative_change_is_defined():
     bigger = WallGrid(-2, 8, 0, 6, 0.05)
     cov = bg.covered(1, bigger)
     assert cov[:, 2:].all() and not cov[:, :2].any()
+
+
+def test_the_mean_is_the_weighted_background_on_a_grown_grid_where_any_view_was():
+    # registration's reference: the exponentially weighted mean, one view already enough,
+    # placed on the wall's grown grid (old pixels keep their wall coordinates)
+    small, grown = WallGrid(0, 4, 0, 4, 0.05), WallGrid(0, 6, 0, 4, 0.05)
+    bg = WallBackgrounds(BackgroundOptions(time_s=2.0, min_views=2.0))
+    assert bg.mean(1, small) is None and 1 not in bg
+    bg.relative(1, 0.0, np.full((4, 4, 3), 0.1, np.float32), np.ones((4, 4), bool), small)
+    image, seen = bg.mean(1, small)
+    assert seen.all() and 1 in bg
+    np.testing.assert_allclose(image, 0.1, rtol=1e-6)
+    bg.relative(1, 2.0, np.full((4, 4, 3), 0.4, np.float32), np.ones((4, 4), bool), small)
+    image, seen = bg.mean(1, grown)
+    assert seen[:, :4].all() and not seen[:, 4:].any() and not image[:, 4:].any()
+    w = math.exp(-1.0)  # the first view, 2 s older, at time constant 2 s
+    np.testing.assert_allclose(image[:, :4], (0.1 * w + 0.4) / (w + 1), rtol=1e-5)
