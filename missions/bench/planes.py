@@ -17,6 +17,9 @@ colour frame, the stereo pair and a pose, and is scored against the simulator's 
 - ``diff_rms_relative``: RMS of the difference images over their valid pixels, relative to
   the mean rectified intensity: the floor (sensor noise, resampling, misalignment) that the
   hidden person's signal -- a fraction of a percent -- has to stand above;
+- ``registered_fraction`` and ``shift_px_rms``: of the rectified wall views, the fraction
+  whose registration to the wall's background (``perception/planes/register.py``) moved them,
+  and the RMS of that shift over all views (wall pixels); ``--no-registration`` turns it off;
 - ``frames_per_s``: front-end steps per second at 640x480 (rendering excluded), wall clock;
   ``cpu_s_per_frame`` is the process CPU time per step (all threads), the figure to read on a
   machine shared with other jobs.
@@ -62,6 +65,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="rectified wall pixel size (m)")
     parser.add_argument("--compare", action="store_true",
                         help="also run the other depth source and the oracle on the same frames")
+    parser.add_argument("--no-registration", action="store_true",
+                        help="rectify with the poses alone (no wall registration)")
 
 
 # ----------------------------------------------------------------------------- metrics
@@ -235,16 +240,18 @@ def _depth_noise(depth, rng):
 
 
 def evaluate(rig, packets, steps, detector: str, depth_source: str, resolution_m: float,
-             seed: int) -> dict[str, Any]:
+             seed: int, registration: bool = True) -> dict[str, Any]:
     """Run one front-end configuration over rendered steps and score it."""
     import numpy as np
 
     from perception.planes.frontend import PlanesFrontend
-    from perception.planes.options import DetectorOptions, PlanesOptions, RectifyOptions
+    from perception.planes.options import (DetectorOptions, PlanesOptions, RectifyOptions,
+                                           RegistrationOptions)
     from perception.types import PoseEstimate
 
     opts = PlanesOptions(detector=DetectorOptions(kind=detector, depth_source=depth_source),
                          rectify=RectifyOptions(resolution_m=resolution_m),
+                         registration=RegistrationOptions(enabled=registration),
                          input_encoding=rig.sensor_options.color.encoding,
                          gamma=rig.sensor_options.color.gamma,
                          vignetting_exponent=rig.sensor_options.color.vignetting_exponent)
@@ -260,6 +267,7 @@ def evaluate(rig, packets, steps, detector: str, depth_source: str, resolution_m
     prev_ids = None
     elapsed = cpu = 0.0
     flags: dict[str, int] = {}
+    shifts: list[float] = []  # per rectified wall view: the registration's shift (px)
     for pkt, (truth, pose) in zip(packets, steps, strict=True):
         color = pkt.color
         if depth_source == "depth_image":
@@ -286,6 +294,7 @@ def evaluate(rig, packets, steps, detector: str, depth_source: str, resolution_m
             frame_ids[wall] = res.planes[k].plane_id if k >= 0 and iou >= 0.5 else None
         assigned.append(frame_ids)
         by_id = {p.plane_id: p for p in res.planes}
+        shifts.extend(float(np.hypot(*p.shift_px)) for p in res.planes if p.grid is not None)
         for patch in res.patches:
             diff2 += float(np.sum(patch.diff[patch.valid] ** 2))
             level += float(np.sum(patch.image[patch.valid]))
@@ -316,6 +325,9 @@ def evaluate(rig, packets, steps, detector: str, depth_source: str, resolution_m
         "align_p95_px": float(np.percentile(errs, 95)) if len(errs) else float("nan"),
         "diff_rms_relative": (float(np.sqrt(diff2 / diff_n) / (level / diff_n))
                               if diff_n and level > 0 else float("nan")),
+        "registered_fraction": (float(np.mean(np.array(shifts) > 0)) if shifts
+                                else float("nan")),
+        "shift_px_rms": float(np.sqrt(np.mean(np.square(shifts)))) if shifts else float("nan"),
         "flags": flags,
     }
 
@@ -343,7 +355,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "step_s": args.step_s, "width": args.width, "height": args.height,
         "resolution_m": args.resolution_m,
     }
-    out.update(evaluate(rig, packets, steps, detector, depth, args.resolution_m, args.seed))
+    reg = not args.no_registration
+    out["registration"] = reg
+    out.update(evaluate(rig, packets, steps, detector, depth, args.resolution_m, args.seed,
+                        reg))
     out["targets"] = TARGETS
     if args.compare:
         other = "stereo" if depth == "depth_image" else "depth_image"
@@ -352,7 +367,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                ("oracle", "oracle", depth)):
             if det == detector and src == depth:
                 continue
-            cmp[name] = evaluate(rig, packets, steps, det, src, args.resolution_m, args.seed)
+            cmp[name] = evaluate(rig, packets, steps, det, src, args.resolution_m, args.seed,
+                                 reg)
         out["compare"] = cmp
     out["render_s"] = render_s
     return out

@@ -52,3 +52,33 @@ def test_alignment_is_zero_with_exact_poses_and_grows_with_pose_noise():
                                                ids0, ids1)
     assert len(results["exact"]) > 100 and results["exact"].max() < 1e-6
     assert np.sqrt(np.mean(results["noisy"] ** 2)) > 0.1
+
+
+def test_registration_takes_a_pose_errors_misalignment_back():
+    # the bench's truth-based misalignment of the second view, whose pose is 0.5 deg off:
+    # registered to the first view, the wall's pixels show the same wall points again
+    from perception.geometry import se3, so3_exp
+    from perception.planes.options import RegistrationOptions, RectifyOptions
+
+    scene = hall_scene()
+    planes = scene.planes()
+    rig = make_rig((160, 120), (320, 240))
+    poses = [body_pose(1.0, 2.0, 1.5, 92), body_pose(1.4, 2.4, 1.6, 84, 3, 2)]
+    err = se3(so3_exp([0, 0, np.radians(0.5)]))
+    rms = {}
+    for reg in (False, True):
+        fe = PlanesFrontend(rig, PlanesOptions(
+            detector=DetectorOptions(kind="oracle"), rectify=RectifyOptions(resolution_m=0.03),
+            registration=RegistrationOptions(enabled=reg)))
+        steps = []
+        for k, wb in enumerate(poses):
+            f = render_frame(scene, rig, wb, t=0.5 * k, planes=planes, noise=0.0, max_freq=3.0)
+            r = fe.process(f.color, None, pose_estimate(0.5 * k, wb if k == 0 else err @ wb))
+            steps.append((r, wb @ rig.body_from_color, f.color.plane_ids))
+        (r1, T1, ids1), (r0, T0, ids0) = steps[1], steps[0]
+        door = next(p for p in r1.planes if p.detection.truth_id == 1)
+        patch = next(p for p in r1.patches if p.plane_id == door.plane_id)
+        old = next(p for p in r0.planes if p.plane_id == door.plane_id)
+        e = bench.alignment_errors(old, door, patch, T0, T1, planes[1], rig.color, ids0, ids1)
+        rms[reg] = float(np.sqrt(np.mean(e ** 2)))
+    assert rms[False] > 1.0 and rms[True] < 0.25 * rms[False]
