@@ -235,6 +235,7 @@ class ClosedLoop:
         self.series = _Series()
         self.events: list[tuple[float, str, str]] = []
         self._walls: Counter[int] = Counter()
+        self._shifts: list[float] = []
         self._timing: dict[str, list[float]] = {}
         self._vio_err: list[float] = []
         self._vio_healthy = 0
@@ -598,6 +599,9 @@ class ClosedLoop:
         used = list(p.planes_used) if p is not None else []
         s.planes.append([int(x) for x in used])
         self._walls.update(used)
+        if out.planes is not None:  # the walls' registration to their backgrounds (px)
+            self._shifts += [float(np.hypot(*tp.shift_px)) for tp in out.planes.planes
+                             if tp.grid is not None]
         if state is not None:
             s.vehicle.append([*map(float, state.position), float(state.yaw)])
         self.recorder.estimation_step(out.t, out, truth)
@@ -680,6 +684,14 @@ class ClosedLoop:
             "planner": self.pilot.name,
             "walls_used": sorted(int(w) for w in self._walls),
             "wall_steps": {str(k): int(v) for k, v in sorted(self._walls.items())},
+            # how far the walls' registration moved their rectified views: the VIO pose's
+            # drift against the walls, in wall pixels (perception/planes/register.py)
+            "registration": {
+                "views": len(self._shifts),
+                "registered_fraction": (float(np.mean(np.array(self._shifts) > 0))
+                                        if self._shifts else None),
+                "shift_px_rms": (float(np.sqrt(np.mean(np.square(self._shifts))))
+                                 if self._shifts else None)},
             "interrupted": interrupted,
             "error": None if error is None else str(error),
             "vehicle_final": self._final_state(),

@@ -556,6 +556,8 @@ def estimation_record(t: float, res: PipelineStep, truth: SourceTruth | None
                 # the wall frame's origin is the grid's bottom-left corner (rectify)
                 g = tp.grid
                 w["extent_m"] = [0.0, (g.c1 - g.c0) * g.res, 0.0, (g.r1 - g.r0) * g.res]
+                # the registration's correction of the pose (rectified pixels, col and row)
+                w["shift_px"] = [float(x) for x in tp.shift_px]
             walls.append(w)
     estimates = []
     for e in res.estimates:

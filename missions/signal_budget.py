@@ -18,6 +18,13 @@ every view) this gives, as RMS over the cells seen:
   running background fed with ``E_without``): what the camera's motion alone makes of static
   walls (their texture resampled from another viewpoint), with no person and no noise.
 
+With ``probe`` on, the budget also keeps, per step, the ``signal`` and the pipeline's
+``relative`` change on cells fixed in the *world* (``cell_m`` squares on each wall plane, so
+the same piece of the building in every episode of a scenario) for :func:`ridge_probe`: how
+well a regressor trained on those cells reads the person's position from the change the
+bound's observer sees and from the change the network sees (``pathfinder bench signal
+--probe``).
+
 A cell counts where it is covered to ``min_cover`` by pixels valid in all of them, with a
 background in both running backgrounds (the pipeline's marks none by a ``relative`` of 0). ``E`` is the sensor's noise-free
 linear signal (``SensorModel.signal``) flat-fielded as the front-end flat-fields the frame.
@@ -61,6 +68,68 @@ def cell_means(image: NDArray, valid: NDArray[np.bool_], grid: Any, cell_px: int
     return total[k] / count[k], key_v[k // len(key_u)], key_u[k % len(key_u)]
 
 
+def world_cells(image: NDArray, valid: NDArray[np.bool_], world_from_plane: F64, res: float,
+                cell_m: float, min_cover: float) -> dict[tuple[int, ...], float]:
+    """Means of a rectified image (channels averaged) over world-fixed cells of its wall:
+    key (normal axis, wall offset in dm, cell along the wall's horizontal world axis, cell in
+    z), kept where the valid pixels cover ``min_cover`` of a cell. The wall frame is
+    ``world_from_plane`` (origin at the grid's bottom-left corner, u along, v up)."""
+    a = np.asarray(image, np.float64)
+    if a.ndim == 3:
+        a = a.mean(-1)
+    r, c = np.nonzero(valid)
+    if len(r) == 0:
+        return {}
+    T = np.asarray(world_from_plane, float)
+    rows = a.shape[0]
+    pts = (T[:3, 3][None] + np.outer((c + 0.5) * res, T[:3, 0])
+           + np.outer((rows - r - 0.5) * res, T[:3, 1]))
+    normal = int(np.argmax(np.abs(T[:3, 2])))
+    along = int(np.argmax(np.abs(T[:3, 0])))
+    offset = int(round(float(pts[0, normal]) * 10))  # dm: a detected wall's offset jitters
+    iu = np.floor(pts[:, along] / cell_m).astype(np.int64)
+    iz = np.floor(pts[:, 2] / cell_m).astype(np.int64)
+    keys, inv = np.unique(np.stack([iu, iz], 1), axis=0, return_inverse=True)
+    inv = inv.ravel()
+    count = np.bincount(inv, minlength=len(keys))
+    total = np.bincount(inv, a[r, c], minlength=len(keys))
+    keep = count >= min_cover * (cell_m / res) ** 2
+    return {(normal, offset, int(k[0]), int(k[1])): float(total[i] / count[i])
+            for i, k in enumerate(keys) if keep[i]}
+
+
+def ridge_probe(X: F64, Y: F64, groups: NDArray, lambdas: tuple[float, ...] = (
+        1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0), folds: int = 5, seed: int = 0
+                ) -> dict[str, Any]:
+    """Ridge regression from feature rows ``X`` to targets ``Y`` (n, d), cross-validated with
+    whole groups (episodes) held out: the RMS of the target's error (Euclidean over its d
+    components) per ``lambda``, the best of them, and the error of predicting the training
+    folds' mean. The best lambda is chosen on the same folds (slightly optimistic, equally so
+    for every feature set compared)."""
+    X, Y, groups = np.asarray(X, float), np.asarray(Y, float), np.asarray(groups)
+    ug = np.unique(groups)
+    if len(ug) < folds:
+        raise ValueError(f"the probe needs at least {folds} episodes, got {len(ug)}")
+    order = np.random.default_rng(seed).permutation(ug)
+    parts = np.array_split(order, folds)
+    err = {lam: [] for lam in lambdas}
+    base = []
+    for part in parts:
+        te = np.isin(groups, part)
+        tr = ~te
+        A = np.c_[X[tr], np.ones(tr.sum())]
+        B = np.c_[X[te], np.ones(te.sum())]
+        AtA, AtY = A.T @ A, A.T @ Y[tr]
+        for lam in lambdas:
+            W = np.linalg.solve(AtA + lam * np.eye(A.shape[1]), AtY)
+            err[lam].append(np.sum((B @ W - Y[te]) ** 2, 1))
+        base.append(np.sum((Y[te] - Y[tr].mean(0)) ** 2, 1))
+    rmse = {lam: math.sqrt(float(np.mean(np.concatenate(e)))) for lam, e in err.items()}
+    best = min(rmse, key=rmse.get)
+    return {"rmse": rmse[best], "lambda": best, "by_lambda": rmse,
+            "mean_rmse": math.sqrt(float(np.mean(np.concatenate(base))))}
+
+
 @dataclass
 class CellBudget:
     """Accumulates the budget over simulated steps (see the module's doc)."""
@@ -70,7 +139,14 @@ class CellBudget:
     #: Per term, the cell values of the committed episodes.
     values: dict[str, list[float]] = field(default_factory=lambda: {t: [] for t in TERMS})
     episodes: int = 0
+    #: Keep the world-cell rows for ``ridge_probe`` (see the module's doc).
+    probe: bool = False
+    #: Per committed episode (in commit order): step time -> {"signal", "pipeline"}: world
+    #: cell key -> mean relative change.
+    rows: list[dict[float, dict[str, dict[tuple[int, ...], float]]]] = field(
+        default_factory=list)
     _pending: dict[str, list[float]] = field(default_factory=dict, repr=False)
+    _pending_rows: dict[float, Any] = field(default_factory=dict, repr=False)
     _empty: Any = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
@@ -83,6 +159,7 @@ class CellBudget:
         from perception.planes.background import WallBackgrounds
 
         self._pending = {t: [] for t in TERMS}
+        self._pending_rows = {}
         self._empty = WallBackgrounds(frontend.options.background)
 
     def commit(self) -> None:
@@ -90,6 +167,9 @@ class CellBudget:
         for t in TERMS:
             self.values[t] += self._pending.get(t, [])
         self._pending = {t: [] for t in TERMS}
+        if self.probe:
+            self.rows.append(self._pending_rows)
+        self._pending_rows = {}
         self.episodes += 1
 
     def add(self, sensor: Any, frontend: Any, result: Any, pose: Any, with_person: Any,
@@ -127,6 +207,11 @@ class CellBudget:
             for name, img in terms.items():
                 m, _, _ = cell_means(img, ok, grid, px, self.min_cover)
                 self._pending[name] += m.tolist()
+            if self.probe:
+                row = self._pending_rows.setdefault(t, {"signal": {}, "pipeline": {}})
+                for name, img in (("signal", signal), ("pipeline", patch.relative)):
+                    row[name].update(world_cells(img, ok, patch.world_from_plane, grid.res,
+                                                 self.cell_m, self.min_cover))
 
     def summary(self) -> dict[str, Any]:
         """RMS of each term over the cells (None without cells), the two signal-to-error

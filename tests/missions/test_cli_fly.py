@@ -338,3 +338,7 @@ def test_the_default_mission_tracks_the_person_better_than_the_room_centre(capsy
     assert s["run"]["nlos_network"] == "loaded" and s["scored_steps"] >= 10
     assert s["planner"] == "active"
     assert math.isfinite(s["rmse_x_mm"]) and s["rmse_x_mm"] < s["centre_rmse_x_mm"]
+    # VIO drifts against the walls, and their registration takes the drift out
+    reg = s["registration"]
+    assert reg["views"] >= 10 and 0 < reg["registered_fraction"] <= 1
+    assert 0 < reg["shift_px_rms"] < 8

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from missions.cli.main import main
-from missions.signal_budget import CellBudget, cell_means
+from missions.signal_budget import CellBudget, cell_means, ridge_probe, world_cells
 from perception.planes.rectify import WallGrid
 
 TINY = re.search(r'TINY_SCENARIO = """(.*?)"""',
@@ -117,3 +117,62 @@ def test_bench_signal(tmp_path, capsys):
     assert doc["steps"] == 6 and doc["seed"] == 2000
     assert main(["bench", "signal", "--config", str(cfg), "--episodes", "0"]) == 2
     assert "--episodes must be at least 1" in capsys.readouterr().err
+    assert main(["bench", "signal", "--config", str(cfg), "--episodes", "3", "--probe"]) == 2
+    assert "--probe needs at least 5 episodes" in capsys.readouterr().err
+
+
+def test_bench_signal_probe(tmp_path, capsys):
+    (tmp_path / "tiny.toml").write_text(TINY)
+    cfg = tmp_path / "gen.toml"
+    cfg.write_text(f'scenario = "{tmp_path / "tiny.toml"}"\nsteps = 6\nwidth = 64\n'
+                   'height = 48\nresolution_m = 0.08\nmin_plane_px = 8\n')
+    assert main(["bench", "signal", "--json", "--config", str(cfg), "--episodes", "7",
+                 "--cell-m", "0.16", "--probe"]) == 0
+    probe = json.loads(capsys.readouterr().out)["probe"]
+    assert 5 <= probe["episodes"] <= 7 and probe["samples"] > 5 and probe["cells"] > 0
+    for key in ("known_room_rmse_m", "pipeline_rmse_m", "mean_rmse_m"):
+        assert np.isfinite(probe[key]) and probe[key] > 0
+
+
+def test_world_cells_are_the_same_piece_of_the_building_in_any_wall_frame():
+    # a wall in the plane y = 6 (u along +x, v up, n = -y) whose brightness is a function of
+    # the world cell; two wall frames of it whose origins differ by whole pixels (another
+    # anchor, as in another episode) give the same cells with the same means
+    res, cell = 0.05, 0.25
+
+    def frame(x0: float, z0: float) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # columns u, v, n
+        T[:3, 3] = [x0, 6.0, z0]
+        return T
+
+    def image(T: np.ndarray, rows: int = 30, cols: int = 40) -> np.ndarray:
+        r, c = np.mgrid[:rows, :cols]
+        x = T[0, 3] + (c + 0.5) * res
+        z = T[2, 3] + (rows - r - 0.5) * res
+        return (np.floor(x / cell) * 10 + np.floor(z / cell)).astype(np.float32)
+
+    cells = []
+    for T in (frame(1.0, 0.0), frame(1.5, 0.25)):
+        img = image(T)
+        cells.append(world_cells(img, np.ones(img.shape, bool), T, res, cell, 1.0))
+    common = set(cells[0]) & set(cells[1])
+    assert len(common) >= 12
+    for k in common:
+        normal, offset, iu, iz = k
+        assert (normal, offset) == (1, 60)       # the y axis, at 6.0 m (in dm)
+        assert cells[0][k] == cells[1][k] == iu * 10 + iz
+
+
+def test_the_ridge_probe_reads_an_informative_feature_and_not_noise():
+    rng = np.random.default_rng(0)
+    groups = np.repeat(np.arange(20), 15)
+    Y = rng.normal(0, 1.0, (300, 2))
+    informative = np.c_[Y @ rng.normal(0, 1, (2, 8)), rng.normal(0, 1, (300, 4))]
+    informative[:, :8] += rng.normal(0, 0.3, (300, 8))
+    good = ridge_probe(informative, Y, groups)
+    assert good["rmse"] < 0.3 * good["mean_rmse"]
+    noise = ridge_probe(rng.normal(0, 1, (300, 12)), Y, groups)
+    assert noise["rmse"] > 0.95 * noise["mean_rmse"]
+    with pytest.raises(ValueError, match="at least 5 episodes"):
+        ridge_probe(informative[:30], Y[:30], groups[:30])
