@@ -237,9 +237,10 @@ class PlanesFrontend:
             return None
         o = self.options.registration
         last = self._shifts.get(pid, (0.0, 0.0))
-        shift = trusted_shift(register(image, valid, ref[0], ref[1], o, last), o)
-        self._shifts[pid] = shift or (0.0, 0.0)
-        return shift
+        reg = register(image, valid, ref[0], ref[1], o, last)
+        if reg is not None:  # (an untrusted one leaves the last as the next start)
+            self._shifts[pid] = reg.shift_px
+        return trusted_shift(reg, o)
 
     def _patch(self, pid: int, t: float, step: int, image: F32, valid: NDArray[np.bool_],
                grid: WallGrid, frame: F64, relative: F32) -> PlanePatch | None:
