@@ -194,8 +194,9 @@ class RegistrationOptions(Options):
     (``perception.planes.register``: the VIO pose's drift, measured on the wall's texture)."""
 
     enabled: bool = True
-    #: Largest shift trusted (rectified pixels); beyond it the view is left as rectified.
-    max_shift_px: float = Field(8.0, gt=0.0)
+    #: Largest change of a wall's shift from its last one (rectified pixels) trusted: a
+    #: step's drift; beyond it the view is left as rectified.
+    max_shift_px: float = Field(4.0, gt=0.0)
     #: Smaller shifts are left alone: within ECC's own bias (its bilinear warp pulls a
     #: fractional shift up to ~0.05 px towards the half pixel), so exact poses stay exact.
     min_shift_px: float = Field(0.1, ge=0.0)

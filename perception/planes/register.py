@@ -21,9 +21,9 @@ once. Choices:
 - shifts below ``min_shift_px`` (0.1) are left alone: ECC's own bias is up to ~0.05 px, and
   exact poses should stay exact;
 - no shift is applied when it cannot be trusted: too few common pixels, a correlation below
-  ``min_correlation`` after alignment (a bare wall: nothing to align on), a shift beyond
-  ``max_shift_px`` (a gross error, better flagged by the tracker than hidden here), or ECC not
-  converging.
+  ``min_correlation`` after alignment (a bare wall: nothing to align on), a shift that moved
+  more than ``max_shift_px`` from where the search started (the wall's last shift: a jump,
+  not a drift), or ECC not converging.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ def register(image: F32, valid: BoolImage, reference: F32, ref_valid: BoolImage,
     # Work on the common pixels' box, grown by the largest shift allowed.
     rows = np.flatnonzero(both.any(axis=1))
     cols = np.flatnonzero(both.any(axis=0))
-    m = int(np.ceil(o.max_shift_px)) + 1
+    m = int(np.ceil(o.max_shift_px + np.hypot(*initial))) + 1
     r0, r1 = max(rows[0] - m, 0), min(rows[-1] + 1 + m, both.shape[0])
     c0, c1 = max(cols[0] - m, 0), min(cols[-1] + 1 + m, both.shape[1])
     cur = _grey(image[r0:r1, c0:c1], valid[r0:r1, c0:c1])
@@ -77,8 +77,10 @@ def register(image: F32, valid: BoolImage, reference: F32, ref_valid: BoolImage,
     except cv2.error:  # ECC raises when it does not converge (uncorrelated views)
         return None
     dx, dy = float(warp[0, 2]), float(warp[1, 2])
-    if not (np.isfinite(corr) and corr >= o.min_correlation and np.hypot(dx, dy)
-            <= o.max_shift_px):
+    # the step's change is bounded, not the total: the drift against the wall's first views
+    # (which its background is locked to) is a random walk that grows without bound
+    if not (np.isfinite(corr) and corr >= o.min_correlation
+            and np.hypot(dx - initial[0], dy - initial[1]) <= o.max_shift_px):
         return None
     return Registration((dx, dy), float(corr))
 

@@ -69,6 +69,18 @@ def test_too_little_overlap_or_too_large_a_shift_is_refused():
     assert register(view, ok, ref, ok, RegistrationOptions(max_shift_px=1.0)) is None
 
 
+def test_the_bound_is_on_the_steps_change_not_on_the_drift_so_far():
+    # 10 px of drift in all: refused from a cold start (max 4), found from the last shift
+    ref = _texture(seed=4)
+    ok = np.ones(ref.shape, bool)
+    view = _shifted(ref, -10.0, 0.0)
+    o = RegistrationOptions(max_shift_px=4.0)
+    assert register(view, ok, ref, ok, o) is None
+    reg = register(view, ok, ref, ok, o, initial=(9.0, 0.5))
+    assert reg is not None
+    np.testing.assert_allclose(reg.shift_px, (10.0, 0.0), atol=0.06)
+
+
 def test_an_even_blur_kernel_is_a_named_error():
     with pytest.raises(ValidationError, match="blur_px"):
         RegistrationOptions(blur_px=4)
