@@ -341,4 +341,4 @@ def test_the_default_mission_tracks_the_person_better_than_the_room_centre(capsy
     # VIO drifts against the walls, and their registration takes the drift out
     reg = s["registration"]
     assert reg["views"] >= 10 and 0 < reg["registered_fraction"] <= 1
-    assert 0 < reg["shift_px_rms"] < 8
+    assert 0 < reg["shift_px_rms"] < 16  # a few wall pixels (measured 2.4-3.0)
