@@ -4,8 +4,9 @@ A wall is rectified with the VIO pose, which drifts: centimetres over the backgr
 10 s memory (the data set generator's VIO-like model: 0.1 deg and 5 mm + 1 % of the distance
 flown per 0.5 s step). A wall pixel then shows a neighbour of the wall point the background
 holds there, and a textured wall's relative change becomes its texture's gradient times the
-misalignment: measured with ``pathfinder bench signal`` (VIO-like poses), the empty room's
-change as the camera moves doubled, to 5 times the person's signal.
+misalignment. Measured with ``pathfinder bench signal --episodes 96`` (the shipped model's
+training scenario, 25 cm cells), the empty room's change as the camera moves is 1.10 % with
+exact poses and 2.95 % with VIO-like ones (the person's signal: 0.44 %); registered, 1.47 %.
 
 The wall's own texture measures that misalignment better than the pose does. The view is
 registered to the background by an in-plane translation (enhanced correlation coefficient,
