@@ -369,8 +369,12 @@ def _render_attempt(opts: GenerateOptions, index: int, attempt: int, base: Any |
                     cache: _SceneCache | None, budget: Any | None = None) -> Any:
     from perception.nlos.data import EpisodeRecord, StepRecord
     from perception.planes.frontend import PlanesFrontend
-    from perception.planes.options import (DetectorOptions, PlanesOptions, RectifyOptions,
-                                           RegistrationOptions)
+    from perception.planes.options import (
+        DetectorOptions,
+        PlanesOptions,
+        RectifyOptions,
+        RegistrationOptions,
+    )
     from perception.types import PoseEstimate
     from sim import world
     from sim.paths import make_path

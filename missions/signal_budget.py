@@ -86,7 +86,7 @@ def world_cells(image: NDArray, valid: NDArray[np.bool_], world_from_plane: F64,
            + np.outer((rows - r - 0.5) * res, T[:3, 1]))
     normal = int(np.argmax(np.abs(T[:3, 2])))
     along = int(np.argmax(np.abs(T[:3, 0])))
-    offset = int(round(float(pts[0, normal]) * 10))  # dm: a detected wall's offset jitters
+    offset = round(float(pts[0, normal]) * 10)  # dm: a detected wall's offset jitters
     iu = np.floor(pts[:, along] / cell_m).astype(np.int64)
     iz = np.floor(pts[:, 2] / cell_m).astype(np.int64)
     keys, inv = np.unique(np.stack([iu, iz], 1), axis=0, return_inverse=True)

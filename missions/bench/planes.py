@@ -245,8 +245,12 @@ def evaluate(rig, packets, steps, detector: str, depth_source: str, resolution_m
     import numpy as np
 
     from perception.planes.frontend import PlanesFrontend
-    from perception.planes.options import (DetectorOptions, PlanesOptions, RectifyOptions,
-                                           RegistrationOptions)
+    from perception.planes.options import (
+        DetectorOptions,
+        PlanesOptions,
+        RectifyOptions,
+        RegistrationOptions,
+    )
     from perception.types import PoseEstimate
 
     opts = PlanesOptions(detector=DetectorOptions(kind=detector, depth_source=depth_source),

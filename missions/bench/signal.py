@@ -100,16 +100,16 @@ def _probe(samples: list[tuple[int, dict[str, Any], Any]]) -> dict[str, Any]:
     (the bound's observer's change) and from the pipeline's relative change."""
     import numpy as np
 
-    from missions.signal_budget import ridge_probe
-
     from missions.dataset import DatasetGenerationError
+    from missions.signal_budget import ridge_probe
 
     episodes = len({e for e, _, _ in samples})
     if episodes < 5:
         raise DatasetGenerationError(
             f"--probe: only {episodes} of the episodes had relay-wall cells with a background "
             "(5 needed); render more episodes or steps")
-    keys = sorted({k for _, row, _ in samples for k in row["signal"]})
+    keys = sorted({k for _, row, _ in samples for name in ("signal", "pipeline")
+                   for k in row[name]})
     index = {k: i for i, k in enumerate(keys)}
     groups = np.array([e for e, _, _ in samples])
     Y = np.array([np.asarray(p, float) for _, _, p in samples]).reshape(-1, 2)

@@ -58,7 +58,7 @@ def test_registration_takes_a_pose_errors_misalignment_back():
     # the bench's truth-based misalignment of the second view, whose pose is 0.5 deg off:
     # registered to the first view, the wall's pixels show the same wall points again
     from perception.geometry import se3, so3_exp
-    from perception.planes.options import RegistrationOptions, RectifyOptions
+    from perception.planes.options import RectifyOptions, RegistrationOptions
 
     scene = hall_scene()
     planes = scene.planes()

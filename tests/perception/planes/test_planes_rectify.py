@@ -7,8 +7,12 @@ from planes_synth import body_pose, hall_scene, make_rig, pose_estimate, render_
 
 from perception.planes.difference import decode_lut, place
 from perception.planes.frontend import PlanesFrontend
-from perception.planes.options import (DetectorOptions, PlanesOptions, RectifyOptions,
-                                       RegistrationOptions)
+from perception.planes.options import (
+    DetectorOptions,
+    PlanesOptions,
+    RectifyOptions,
+    RegistrationOptions,
+)
 from perception.types import ColorFrame
 
 SCENE = hall_scene()
