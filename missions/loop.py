@@ -84,6 +84,7 @@ from missions.recording_api import NullRecorder, Recorder, RunInfo
 from missions.sources.base import SensorSource, SourceTruth
 from perception.config import Options
 from perception.pipeline import PerceptionPipeline, PipelineStep, echo_options
+from perception.planes.register import shift_stats
 from perception.types import PoseEstimate
 
 F64 = NDArray[np.float64]
@@ -671,6 +672,7 @@ class ClosedLoop:
         load, mean = load_of(self._cost)
         cpu_load, cpu_mean = load_of(self._cpu)
         t_end = self._t_done if self._t_done is not None else float(self.vehicle.vehicle_time)
+        moved = shift_stats(self._shifts) or (None, None)
         summary: dict[str, Any] = {
             **errs,
             # take-off command to touch-down (or to the interruption), vehicle seconds
@@ -686,12 +688,8 @@ class ClosedLoop:
             "wall_steps": {str(k): int(v) for k, v in sorted(self._walls.items())},
             # how far the walls' registration moved their rectified views: the VIO pose's
             # drift against the walls, in wall pixels (perception/planes/register.py)
-            "registration": {
-                "views": len(self._shifts),
-                "registered_fraction": (float(np.mean(np.array(self._shifts) > 0))
-                                        if self._shifts else None),
-                "shift_px_rms": (float(np.sqrt(np.mean(np.square(self._shifts))))
-                                 if self._shifts else None)},
+            "registration": {"views": len(self._shifts), "registered_fraction": moved[0],
+                             "shift_px_rms": moved[1]},
             "interrupted": interrupted,
             "error": None if error is None else str(error),
             "vehicle_final": self._final_state(),

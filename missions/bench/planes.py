@@ -251,6 +251,7 @@ def evaluate(rig, packets, steps, detector: str, depth_source: str, resolution_m
         RectifyOptions,
         RegistrationOptions,
     )
+    from perception.planes.register import shift_stats
     from perception.types import PoseEstimate
 
     opts = PlanesOptions(detector=DetectorOptions(kind=detector, depth_source=depth_source),
@@ -317,6 +318,7 @@ def evaluate(rig, packets, steps, detector: str, depth_source: str, resolution_m
         prev_ids = gt
     errs = np.concatenate(align) if align else np.empty(0)
     cons, pairs = id_consistency(assigned)
+    moved = shift_stats(shifts) or (float("nan"), float("nan"))
     return {
         "mask_iou": float(np.mean(ious)) if ious else float("nan"),
         "id_consistency": cons,
@@ -329,9 +331,8 @@ def evaluate(rig, packets, steps, detector: str, depth_source: str, resolution_m
         "align_p95_px": float(np.percentile(errs, 95)) if len(errs) else float("nan"),
         "diff_rms_relative": (float(np.sqrt(diff2 / diff_n) / (level / diff_n))
                               if diff_n and level > 0 else float("nan")),
-        "registered_fraction": (float(np.mean(np.array(shifts) > 0)) if shifts
-                                else float("nan")),
-        "shift_px_rms": float(np.sqrt(np.mean(np.square(shifts)))) if shifts else float("nan"),
+        "registered_fraction": moved[0],
+        "shift_px_rms": moved[1],
         "flags": flags,
     }
 

@@ -62,9 +62,7 @@ class WallBackgrounds:
         if wall is None:
             acc = np.zeros(image.shape[:2] + (image.shape[2] + 1,), np.float32)
         else:
-            acc = wall.acc
-            if wall.grid != grid:  # the wall's frame grew: old pixels keep their place
-                acc, _ = place(acc, acc[..., -1] > 0, wall.grid.offset_in(grid), grid.shape)
+            acc = _on_grid(wall, grid)
             total, weight = acc[..., :-1], acc[..., -1]
             ok = valid & (weight >= o.min_views) & (total > 0).all(-1)
             rel[ok] = image[ok] * weight[ok, None] / total[ok] - 1.0
@@ -80,9 +78,7 @@ class WallBackgrounds:
         wall = self._walls.get(plane_id)
         if wall is None:
             return None
-        acc = wall.acc
-        if wall.grid != grid:
-            acc, _ = place(acc, acc[..., -1] > 0, wall.grid.offset_in(grid), grid.shape)
+        acc = _on_grid(wall, grid)
         weight = acc[..., -1]
         seen = weight > 0
         out = np.zeros(acc.shape[:2] + (acc.shape[2] - 1,), np.float32)
@@ -95,12 +91,19 @@ class WallBackgrounds:
         wall = self._walls.get(plane_id)
         if wall is None:
             return np.zeros(grid.shape, bool)
-        acc = wall.acc
-        if wall.grid != grid:
-            acc, _ = place(acc, acc[..., -1] > 0, wall.grid.offset_in(grid), grid.shape)
+        acc = _on_grid(wall, grid)
         return (acc[..., -1] >= self.options.min_views) & (acc[..., :-1] > 0).all(-1)
 
     def prune(self, t: float) -> None:
         """Drop the backgrounds of walls unseen for ``forget_after_s``."""
         limit = self.options.forget_after_s
         self._walls = {k: w for k, w in self._walls.items() if t - w.t <= limit}
+
+
+def _on_grid(wall: _Wall, grid: WallGrid) -> F32:
+    """The wall's accumulator on ``grid``: when the wall's frame grew, old pixels keep their
+    place (``difference.place``)."""
+    if wall.grid == grid:
+        return wall.acc
+    acc, _ = place(wall.acc, wall.acc[..., -1] > 0, wall.grid.offset_in(grid), grid.shape)
+    return acc

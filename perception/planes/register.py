@@ -29,6 +29,7 @@ once. Choices:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -112,3 +113,12 @@ def _grey(image: F32, valid: BoolImage) -> F32:
     if valid.any():
         g[~valid] = g[valid].mean()
     return g
+
+
+def shift_stats(shifts: Sequence[float]) -> tuple[float, float] | None:
+    """Of wall views' registration shifts (their lengths in px; 0: the view was not moved):
+    the fraction that was moved and the RMS shift over all of them; None for no views."""
+    if len(shifts) == 0:
+        return None
+    a = np.asarray(shifts, float)
+    return float(np.mean(a > 0)), float(np.sqrt(np.mean(a * a)))

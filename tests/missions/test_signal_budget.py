@@ -104,11 +104,17 @@ def test_the_budget_needs_begin_and_sane_cells():
     assert CellBudget().summary()["signal_rms"] is None  # no cells yet
 
 
-def test_bench_signal(tmp_path, capsys):
+def _tiny_config(tmp_path: Path) -> Path:
+    """Generator options for 6 steps of the tiny scene at 64 x 48."""
     (tmp_path / "tiny.toml").write_text(TINY)
     cfg = tmp_path / "gen.toml"
     cfg.write_text(f'scenario = "{tmp_path / "tiny.toml"}"\nsteps = 6\nwidth = 64\n'
                    'height = 48\nresolution_m = 0.08\nmin_plane_px = 8\n')
+    return cfg
+
+
+def test_bench_signal(tmp_path, capsys):
+    cfg = _tiny_config(tmp_path)
     assert main(["bench", "signal", "--json", "--config", str(cfg), "--episodes", "1",
                  "--cell-m", "0.16"]) == 0
     doc = json.loads(capsys.readouterr().out)
@@ -122,10 +128,7 @@ def test_bench_signal(tmp_path, capsys):
 
 
 def test_bench_signal_probe(tmp_path, capsys):
-    (tmp_path / "tiny.toml").write_text(TINY)
-    cfg = tmp_path / "gen.toml"
-    cfg.write_text(f'scenario = "{tmp_path / "tiny.toml"}"\nsteps = 6\nwidth = 64\n'
-                   'height = 48\nresolution_m = 0.08\nmin_plane_px = 8\n')
+    cfg = _tiny_config(tmp_path)
     assert main(["bench", "signal", "--json", "--config", str(cfg), "--episodes", "7",
                  "--cell-m", "0.16", "--probe"]) == 0
     probe = json.loads(capsys.readouterr().out)["probe"]

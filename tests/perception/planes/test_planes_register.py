@@ -10,7 +10,7 @@ from test_planes_rectify import PLANES, RIG, SCENE, _door, _shift, _two_views
 
 from perception.geometry import se3, so3_exp
 from perception.planes.options import RegistrationOptions
-from perception.planes.register import register
+from perception.planes.register import register, shift_stats
 
 
 def _texture(shape=(90, 140), seed=0) -> np.ndarray:
@@ -120,3 +120,9 @@ def test_another_image_is_rectified_with_the_steps_registration():
     again = fe.rectify_onto(result, fe.linearise(f.color.image), pose)[patch.plane_id]
     np.testing.assert_array_equal(again[1], patch.valid | (again[1] & ~patch.valid))
     np.testing.assert_allclose(again[0][patch.valid], patch.image[patch.valid], atol=1e-6)
+
+
+def test_shift_stats_count_the_moved_views_and_the_rms_over_all():
+    assert shift_stats([]) is None
+    fraction, rms = shift_stats([0.0, 3.0, 4.0, 0.0])
+    assert fraction == 0.5 and rms == np.sqrt(25 / 4)
