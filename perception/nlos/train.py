@@ -255,11 +255,17 @@ def _model_config(opts: NlosOptions, norm: Normalisation, topts: TrainOptions,
 def train(topts: TrainOptions) -> dict[str, Any]:
     """Train (or resume) a run; returns the last validation metrics."""
     d = setup_distributed(topts.device)
-    try:
+    if d.world <= 1:
         return _train(topts, d)
-    finally:
-        if d.world > 1 and dist.is_initialized():
-            dist.destroy_process_group()
+    # No teardown after a failure: a rank still inside a collective would never meet it
+    # (torchrun stops the others). After success, all ranks meet first: a rank that left
+    # the group while rank 0 still wrote its files died at exit in gloo's threads (SIGABRT,
+    # "terminate called without an active exception"; 1 in 2 runs on a loaded host).
+    metrics = _train(topts, d)
+    if dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()
+    return metrics
 
 
 def _train(topts: TrainOptions, d: Dist) -> dict[str, Any]:
