@@ -18,8 +18,10 @@ every view) this gives, as RMS over the cells seen:
   running background fed with ``E_without``): what the camera's motion alone makes of static
   walls (their texture resampled from another viewpoint), with no person and no noise.
 
-With ``probe`` on, the budget also keeps, per step, the ``signal`` and the pipeline's
-``relative`` change on cells fixed in the *world* (``cell_m`` squares on each wall plane, so
+With ``probe`` on, the budget also keeps, per step, the ``signal``, the ``clean`` change (the
+noise-free view with the person against its own causal running background: what the
+pipeline would read with a perfect camera and exact poses) and the pipeline's ``relative``
+change on cells fixed in the *world* (``cell_m`` squares on each wall plane, so
 the same piece of the building in every episode of a scenario) for :func:`ridge_probe`: how
 well a regressor trained on those cells reads the person's position from the change the
 bound's observer sees and from the change the network sees (``pathfinder bench signal
@@ -41,6 +43,8 @@ from numpy.typing import NDArray
 
 F64 = NDArray[np.float64]
 TERMS: tuple[str, ...] = ("signal", "sensor", "background", "nuisance")
+#: The probe's feature sets (see the module's doc).
+PROBED: tuple[str, ...] = ("signal", "clean", "pipeline")
 
 
 def cell_means(image: NDArray, valid: NDArray[np.bool_], grid: Any, cell_px: int,
@@ -119,9 +123,13 @@ def ridge_probe(X: F64, Y: F64, groups: NDArray, lambdas: tuple[float, ...] = (
         tr = ~te
         A = np.c_[X[tr], np.ones(tr.sum())]
         B = np.c_[X[te], np.ones(te.sum())]
-        AtA, AtY = A.T @ A, A.T @ Y[tr]
+        # The same ridge solution in its primal (d x d) or dual (n x n) form, the smaller.
+        dual = A.shape[0] < A.shape[1]
+        G = A @ A.T if dual else A.T @ A
+        rhs = Y[tr] if dual else A.T @ Y[tr]
         for lam in lambdas:
-            W = np.linalg.solve(AtA + lam * np.eye(A.shape[1]), AtY)
+            sol = np.linalg.solve(G + lam * np.eye(G.shape[0]), rhs)
+            W = A.T @ sol if dual else sol
             err[lam].append(np.sum((B @ W - Y[te]) ** 2, 1))
         base.append(np.sum((Y[te] - Y[tr].mean(0)) ** 2, 1))
     rmse = {lam: math.sqrt(float(np.mean(np.concatenate(e)))) for lam, e in err.items()}
@@ -141,13 +149,14 @@ class CellBudget:
     episodes: int = 0
     #: Keep the world-cell rows for ``ridge_probe`` (see the module's doc).
     probe: bool = False
-    #: Per committed episode (in commit order): step time -> {"signal", "pipeline"}: world
-    #: cell key -> mean relative change.
+    #: Per committed episode (in commit order): step time -> {"signal", "clean",
+    #: "pipeline"}: world cell key -> mean relative change.
     rows: list[dict[float, dict[str, dict[tuple[int, ...], float]]]] = field(
         default_factory=list)
     _pending: dict[str, list[float]] = field(default_factory=dict, repr=False)
     _pending_rows: dict[float, Any] = field(default_factory=dict, repr=False)
     _empty: Any = field(default=None, repr=False)
+    _clean: Any = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if not (self.cell_m > 0 and 0 < self.min_cover <= 1):
@@ -161,6 +170,7 @@ class CellBudget:
         self._pending = {t: [] for t in TERMS}
         self._pending_rows = {}
         self._empty = WallBackgrounds(frontend.options.background)
+        self._clean = WallBackgrounds(frontend.options.background)
 
     def commit(self) -> None:
         """The episode was kept: its cells count."""
@@ -194,6 +204,9 @@ class CellBudget:
             empty, v_e = expected[False][patch.plane_id]
             has_bg = self._empty.covered(patch.plane_id, grid)
             nuisance = self._empty.relative(patch.plane_id, t, empty, v_e, grid)
+            # the noise-free view with the person against its own causal background: the
+            # pipeline with a perfect camera and exact poses
+            clean = self._clean.relative(patch.plane_id, t, with_p, v_w, grid)
             # the pipeline marks "no background yet" by a relative change of exactly 0
             ok = (patch.valid & v_w & v_e & has_bg & (empty.min(-1) > 0)
                   & np.all(patch.relative != 0, -1))
@@ -208,8 +221,9 @@ class CellBudget:
                 m, _, _ = cell_means(img, ok, grid, px, self.min_cover)
                 self._pending[name] += m.tolist()
             if self.probe:
-                row = self._pending_rows.setdefault(t, {"signal": {}, "pipeline": {}})
-                for name, img in (("signal", signal), ("pipeline", patch.relative)):
+                row = self._pending_rows.setdefault(t, {n: {} for n in PROBED})
+                for name, img in (("signal", signal), ("clean", clean),
+                                  ("pipeline", patch.relative)):
                     row[name].update(world_cells(img, ok, patch.world_from_plane, grid.res,
                                                  self.cell_m, self.min_cover))
 

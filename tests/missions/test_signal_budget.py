@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from missions.bench.signal import Sample, _previous
 from missions.cli.main import main
 from missions.signal_budget import CellBudget, cell_means, ridge_probe, world_cells
 from perception.planes.rectify import WallGrid
@@ -129,12 +130,25 @@ def test_bench_signal(tmp_path, capsys):
 
 def test_bench_signal_probe(tmp_path, capsys):
     cfg = _tiny_config(tmp_path)
+    # 9 steps: the walls' backgrounds form by 2.5 s, so each episode probes 3-4 steps in a row
     assert main(["bench", "signal", "--json", "--config", str(cfg), "--episodes", "7",
-                 "--cell-m", "0.16", "--probe"]) == 0
+                 "--steps", "9", "--cell-m", "0.16", "--probe"]) == 0
     probe = json.loads(capsys.readouterr().out)["probe"]
     assert 5 <= probe["episodes"] <= 7 and probe["samples"] > 5 and probe["cells"] > 0
-    for key in ("known_room_rmse_m", "pipeline_rmse_m", "mean_rmse_m"):
+    for key in ("known_room_rmse_m", "clean_causal_rmse_m", "pipeline_rmse_m", "mean_rmse_m",
+                "known_room_velocity_rmse_m_s", "pipeline_velocity_rmse_m_s",
+                "mean_velocity_rmse_m_s", "zero_velocity_rmse_m_s"):
         assert np.isfinite(probe[key]) and probe[key] > 0
+    assert 0 < probe["velocity_samples"] < probe["samples"]  # an episode's first has none
+
+
+def test_the_velocity_probe_pairs_a_step_with_its_episodes_step_before():
+    def at(episode, t):
+        return Sample(episode, t, {}, (0, 0), (0, 0))
+
+    # episode 0: steps at 0, 0.5, 1.0, then a gap (2.0: no step before it); episode 1 at 1.5
+    samples = [at(0, 1.0), at(1, 1.5), at(0, 0.0), at(0, 0.5), at(0, 2.0), at(1, 2.0)]
+    assert _previous(samples) == [3, None, None, 2, None, 1]
 
 
 def test_world_cells_are_the_same_piece_of_the_building_in_any_wall_frame():
@@ -179,3 +193,16 @@ def test_the_ridge_probe_reads_an_informative_feature_and_not_noise():
     assert noise["rmse"] > 0.95 * noise["mean_rmse"]
     with pytest.raises(ValueError, match="at least 5 episodes"):
         ridge_probe(informative[:30], Y[:30], groups[:30])
+
+
+def test_the_ridge_probe_solves_wide_features_in_dual_form_with_the_same_answer():
+    # Zero columns leave a ridge solution unchanged, but turn 300 x 12 (primal) into
+    # 300 x 512 (more features than training rows: the dual form).
+    rng = np.random.default_rng(1)
+    groups = np.repeat(np.arange(20), 15)
+    Y = rng.normal(0, 1.0, (300, 2))
+    X = Y @ rng.normal(0, 1, (2, 12)) + rng.normal(0, 0.5, (300, 12))
+    narrow = ridge_probe(X, Y, groups)
+    wide = ridge_probe(np.c_[X, np.zeros((300, 500))], Y, groups)
+    for lam, rmse in narrow["by_lambda"].items():
+        assert wide["by_lambda"][lam] == pytest.approx(rmse, rel=1e-6)
