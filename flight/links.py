@@ -3,7 +3,8 @@
 One URL syntax for the whole of PathFinder, MAVSDK's (v2 and later):
 
 - ``udpin://HOST:PORT``   listen on a local UDP port (what PX4 SITL's API link expects:
-  ``udpin://0.0.0.0:14540``); replies go to whoever sent to us.
+  ``udpin://127.0.0.1:14540`` on this machine, ``0.0.0.0`` for every interface); replies go
+  to whoever sent to us.
 - ``udpout://HOST:PORT``  send to a remote UDP port (and receive its replies).
 - ``tcp://HOST:PORT`` / ``tcpout://HOST:PORT``  connect to a TCP server (e.g. a telemetry
   radio bridge); ``tcpin://HOST:PORT`` listens for one.
@@ -11,7 +12,8 @@ One URL syntax for the whole of PathFinder, MAVSDK's (v2 and later):
 - ``udp://HOST:PORT``  the deprecated MAVSDK spelling of ``udpin://`` (MAVSDK still accepts
   it with that meaning, so we do too).
 
-PX4 SITL instance ``N`` uses API port ``14540 + N``; :func:`api_url` builds that URL.
+PX4 SITL instance ``N`` uses API port ``14540 + N``; :func:`api_url` builds that URL (on
+loopback: ``udpin://127.0.0.1:14540``).
 """
 
 from __future__ import annotations
@@ -94,8 +96,12 @@ def parse_link(url: str) -> Link:
     return Link(url=url, kind=kind, host=host, port=port)
 
 
-def api_url(instance: int = 0, host: str = "0.0.0.0") -> str:
-    """The URL a client listens on for PX4 SITL instance ``instance`` (``udpin``, 14540+N)."""
+def api_url(instance: int = 0, host: str = "127.0.0.1") -> str:
+    """The URL a client listens on for PX4 SITL instance ``instance`` (``udpin``, 14540+N).
+
+    On loopback by default: a SITL on this machine (ours or PX4's) sends there, and a
+    listener on every interface would answer whoever on the network sends to it. Pass
+    ``host="0.0.0.0"`` for a simulator in a container or on another machine."""
     if not (0 <= instance <= 99):
         raise LinkError(f"SITL instance must be in 0..99, got {instance}")
     return f"udpin://{host}:{PX4_API_PORT + instance}"

@@ -43,6 +43,7 @@ from flight.errors import LinkError, VehicleError
 from flight.frames import GeodeticHome
 from flight.links import Link, parse_link
 from flight.mission import Mission
+from flight.statustext import StatusTextAssembler
 from flight.vehicle import (
     Battery,
     FlightMode,
@@ -266,6 +267,7 @@ class MavlinkVehicle(Vehicle):
         self._mission_total = 0
         self._mission_state = 0
         self._mission_reached: list[int] = []
+        self._texts = StatusTextAssembler()
         self._uploaded_count = 0
         self._setpoint: tuple[int, list[float]] | None = None
         self._offboard_thread: threading.Thread | None = None
@@ -519,7 +521,9 @@ class MavlinkVehicle(Vehicle):
 
     def _on_statustext(self, m: Any) -> None:
         self._hub.touch()
-        log.info("vehicle: %s", m.text)
+        for _, text in self._texts.add(int(m.severity), str(m.text), int(getattr(m, "id", 0)),
+                                       int(getattr(m, "chunk_seq", 0))):
+            log.info("vehicle: %s", text)
 
     _HANDLERS: ClassVar[dict[str, Callable[[MavlinkVehicle, Any], None]]] = {
         "HEARTBEAT": _on_heartbeat,

@@ -92,6 +92,8 @@ SEV_CRITICAL = 2
 SEV_WARNING = 4
 SEV_NOTICE = 5
 SEV_INFO = 6
+#: Longest STATUSTEXT queued (characters; sent in 50-byte MAVLink 2 chunks).
+MAX_STATUSTEXT = 500
 
 #: PX4's magic number for a forced arm / disarm (param2 of MAV_CMD_COMPONENT_ARM_DISARM).
 FORCE_MAGIC = 21196
@@ -223,8 +225,8 @@ class Autopilot:
         return Frame(self.origin, self.home_ned, self.home_geo[2])
 
     def say(self, severity: int, text: str) -> None:
-        """Queue a STATUSTEXT."""
-        self.statustexts.append((severity, text[:50]))
+        """Queue a STATUSTEXT (a long one goes out in MAVLink 2 chunks)."""
+        self.statustexts.append((severity, text[:MAX_STATUSTEXT]))
 
     # ================================================================== main loop
     def step(self) -> None:

@@ -64,6 +64,7 @@ from flight.sitl.params import (
     decode_param_value,
     encode_param_value,
 )
+from flight.statustext import statustext_chunks
 
 log = logging.getLogger(__name__)
 
@@ -200,6 +201,7 @@ class MavlinkServer:
                  signing_key: bytes | None = None, key_path: Path | None = None) -> None:
         self.ap = ap
         self.params = params
+        self._statustext_id = 0  # of the last chunked STATUSTEXT (1..65535, then around)
         self.system_id = system_id
         self.telemetry = streams.Telemetry(ap, instance, imu_noise, seed)
         self.links = [Link("API", api_ports[0], api_ports[1], streams.API_RATES, system_id, 0)]
@@ -328,7 +330,10 @@ class MavlinkServer:
         ap = self.ap
         if ap.statustexts:
             for severity, text in ap.statustexts:
-                self._send_all(mavlink.MAVLink_statustext_message(severity, text.encode(), 0, 0))
+                self._statustext_id = self._statustext_id % 65535 + 1
+                for ident, seq, chunk in statustext_chunks(text, self._statustext_id):
+                    self._send_all(mavlink.MAVLink_statustext_message(severity, chunk, ident,
+                                                                      seq))
             ap.statustexts.clear()
         if ap.mission_events:
             for ev in ap.mission_events:

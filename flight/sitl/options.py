@@ -106,7 +106,7 @@ class SitlPorts:
     @property
     def api_url(self) -> str:
         """What a MAVSDK client of the API link connects with."""
-        return f"udpin://0.0.0.0:{self.api_remote}"
+        return f"udpin://{LOOPBACK}:{self.api_remote}"
 
 
 def parse_home(text: str) -> tuple[float, float, float]:

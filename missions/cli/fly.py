@@ -9,7 +9,7 @@ per-plane estimates, the fused trajectory, the ground truth when simulated: Foxg
 tools read it), ``report.json``, the PNG plots and ``report.html``; with ``--json`` it prints
 the figures. Ctrl-C lands the vehicle and still writes everything recorded (exit 130).
 
-- ``--connect URL`` flies an already running vehicle (PX4 SITL: ``udpin://0.0.0.0:14540``).
+- ``--connect URL`` flies an already running vehicle (PX4 SITL: ``udpin://127.0.0.1:14540``).
   A vehicle the loop did not start may be real: ``--sitl`` declares it a simulator;
   ``--real`` flies a real vehicle after pre-flight checks (link, GPS or vision, health,
   battery, geofence) and refuses if any fails. Without either flag, ``--connect`` is refused.

@@ -7,8 +7,8 @@ summary; a bad file exits 2 with one line naming the file, the item and the fiel
 ``fly`` uploads the mission and flies it through the Vehicle API, printing progress. Without
 ``--connect`` it starts the built-in SITL vehicle in this process (``--speed K`` times real
 time, PX4 SITL ports of ``--instance N``) and connects to it as PX4 users do
-(``udpin://0.0.0.0:14540+N``); with ``--connect URL`` it flies whatever vehicle is there:
-PX4 SITL (``udpin://0.0.0.0:14540``), a real PX4 over a telemetry radio
+(``udpin://127.0.0.1:14540+N``); with ``--connect URL`` it flies whatever vehicle is there:
+PX4 SITL (``udpin://127.0.0.1:14540``), a real PX4 over a telemetry radio
 (``serial:///dev/ttyUSB0:57600``) or a companion link. ``--json`` prints one JSON object
 with the flight's figures (waypoint misses, corridor deviation, vehicle and wall time).
 """
@@ -36,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     fly.add_argument("file", help="QGroundControl .plan, or PathFinder .toml/.yaml mission")
     _common(fly)
     fly.add_argument("--connect", metavar="URL", default=None,
-                     help="vehicle link (udpin://0.0.0.0:14540, tcp://HOST:PORT, "
+                     help="vehicle link (udpin://127.0.0.1:14540, tcp://HOST:PORT, "
                           "serial:///dev/ttyACM0:57600); default: start the built-in SITL")
     fly.add_argument("--speed", type=float, default=1.0,
                      help="built-in SITL speed-up factor (default 1: real time)")

@@ -20,7 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "sitl", help="run the built-in SITL multirotor (MAVLink on PX4 SITL's ports)",
         description="Run the built-in multirotor. Clients connect as to PX4 SITL: MAVSDK "
-                    "udpin://0.0.0.0:14540, pymavlink udpin:0.0.0.0:14540 (plus the instance); "
+                    "udpin://127.0.0.1:14540, pymavlink udpin:127.0.0.1:14540 (plus the "
+                    "instance); "
                     "a ground station listens on 14550.")
     p.add_argument("--speed", type=float, default=None,
                    help="simulation speed: K times faster than real time (default 1)")

@@ -336,12 +336,14 @@ class SimSource:
             packet, truth, ready_at, render_s = pre[2].result()
             # idle: the part of this wait before the step's telemetry had arrived (the render
             # thread may have waited for it before the read began), not the rendering after
-            self.last_wait_s = min(max(ready_at - began, 0.0), time.monotonic() - began)
+            # (ready_at is None: the telemetry was complete when the rendering began)
+            self.last_wait_s = 0.0 if ready_at is None else \
+                min(max(ready_at - began, 0.0), time.monotonic() - began)
         else:
             self._drop_prefetch()
             began = time.monotonic()
             packet, truth, ready_at, render_s = self._render(index, bool(full), timeout_s)
-            self.last_wait_s = ready_at - began
+            self.last_wait_s = 0.0 if ready_at is None else max(ready_at - began, 0.0)
         self.last_render_s = render_s
         self.last_prefetched = prefetched
         t = self.time_of(index)
@@ -365,13 +367,16 @@ class SimSource:
                 log.debug("dropped prefetch of step %d: %s", pre[0], err)  # re-raises
 
     def _render(self, index: int, full: bool, timeout_s: float
-                ) -> tuple[SensorPacket, SourceTruth, float, float]:
+                ) -> tuple[SensorPacket, SourceTruth, float | None, float]:
         """Wait for step ``index``'s telemetry, then render it: (packet without IMU, truth,
-        the monotonic time the telemetry was complete, the rendering's seconds)."""
+        the monotonic time the telemetry was complete -- None if it was on arrival --, the
+        rendering's seconds)."""
         began = time.monotonic()
         deadline = began + timeout_s
+        waited = False
         with self._cond:
             while self.latest_index() < index:
+                waited = True
                 if self._closing:
                     raise MissionsError(f"sim source: closed before step {index}'s telemetry")
                 left = deadline - time.monotonic()
@@ -381,7 +386,9 @@ class SimSource:
                         f"(run clock) within {timeout_s:g} s; last pose at "
                         f"{self._poses.last_t:.3f} s, last IMU at {self._last_imu_t:.3f} s")
                 self._cond.wait(min(left, 0.05))
-        ready_at = time.monotonic()
+        # complete already: no idle time at all (not the few microseconds, or on a loaded
+        # host the milliseconds, this check took)
+        ready_at = time.monotonic() if waited else None
         if self._worker is not None:
             # blocks in the pipe, the GIL released, while the child renders
             step = self._worker.render(index, full, self._poses.take_new())
@@ -392,8 +399,9 @@ class SimSource:
         # a VIO-only step is the empty room's stereo pair alone (SimRig.stereo_frame: the pair
         # SimRig.packet(index, with_person=False) renders, compared pixel for pixel in
         # tests/missions/test_sources_sim.py)
+        rendering = time.monotonic()
         packet, truth = render_step(self.sim_rig, index, full)
-        return packet, truth, ready_at, time.monotonic() - ready_at
+        return packet, truth, ready_at, time.monotonic() - rendering
 
     def close(self) -> None:
         """Unsubscribe, stop the render thread and process, release the renderer

@@ -1,7 +1,7 @@
 """Issue 3's flight targets, flown against the built-in SITL over loopback UDP.
 
 1. A MAVSDK client written as a user would write it (plain ``mavsdk`` 4.x API, PX4's
-   ``udpin://0.0.0.0:14540+N``): arm, take off to 3 m, upload and fly a 4-waypoint .plan
+   ``udpin://127.0.0.1:14540+N``): arm, take off to 3 m, upload and fly a 4-waypoint .plan
    (imported by MAVSDK's own QGC importer), land. Every waypoint reached within 1.0 m with
    the plan's default acceptance radius, hover error <= 0.2 m RMS, the track within a 1.5 m
    corridor of the legs.
@@ -66,7 +66,7 @@ def fly_like_a_user(plan, instance: int, speed: float) -> dict[str, float]:
 
         mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
         try:
-            mavsdk.add_any_connection(f"udpin://0.0.0.0:{14540 + instance}")
+            mavsdk.add_any_connection(f"udpin://127.0.0.1:{14540 + instance}")
             drone = mavsdk.first_autopilot(15.0)
             assert drone is not None, "no autopilot"
             action, telemetry, mission = Action(drone), Telemetry(drone), MissionRaw(drone)

@@ -31,8 +31,8 @@ def test_serial_url():
 
 
 def test_api_url_follows_px4_instances():
-    assert api_url(0) == "udpin://0.0.0.0:14540"
-    assert api_url(3) == "udpin://0.0.0.0:14543"
+    assert api_url(0) == "udpin://127.0.0.1:14540"  # loopback unless asked otherwise
+    assert api_url(3, host="0.0.0.0") == "udpin://0.0.0.0:14543"
     with pytest.raises(LinkError, match="instance"):
         api_url(-1)
 

@@ -46,11 +46,17 @@ def test_max_altitude_option_applies_to_files_without_one(tmp_path, capsys):
     assert "above the geofence maximum 2 m" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("args", [["mission", "--help"], ["mission", "fly", "--help"]])
-def test_help_lists_the_actions_and_options(args):
+@pytest.mark.parametrize("args, expected", [
+    (["mission", "--help"], ["check", "fly"]),
+    (["mission", "fly", "--help"], ["--connect", "--speed", "--instance", "--signing-key",
+                                    "--backend", "--json"]),
+])
+def test_help_lists_the_actions_and_options(args, expected):
     out = subprocess.run([sys.executable, "-m", "missions.cli.main", *args], cwd=ROOT,
                          capture_output=True, text=True, check=True).stdout
-    assert "check" in out or "--connect" in out
+    assert out.startswith("usage: pathfinder mission")
+    for word in expected:
+        assert word in out
 
 
 def test_fly_default_plan_on_the_builtin_sitl(capsys, instance):

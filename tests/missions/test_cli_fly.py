@@ -160,7 +160,10 @@ def test_a_flight_writes_its_recording_report_plots_and_html(flight):
     ok = np.isfinite(np.array(report["series"]["estimate"], dtype=float)).all(1)
     assert report["centre_rmse_x_mm"] == pytest.approx(1000 * np.sqrt(np.mean(np.sum(
         (truth[ok, :2] - [1.5, 5.65]) ** 2, axis=1))))
-    assert all(isinstance(w, int) for w in report["walls_used"])
+    # the walls used are the walls that fed estimation steps, each counted there
+    assert report["walls_used"] and all(isinstance(w, int) for w in report["walls_used"])
+    assert {str(w) for w in report["walls_used"]} == set(report["wall_steps"])
+    assert all(n > 0 for n in report["wall_steps"].values())
     # the estimates cover the flight up to the touch-down (behind, the loop catches up)
     landed = max(e["t"] for e in report["events"] if e["kind"] == "landed")
     assert report["series"]["t"][-1] >= landed - 0.5 - 1e-6, (report["series"]["t"][-1], landed)

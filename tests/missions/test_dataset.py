@@ -121,6 +121,7 @@ def test_episode_holds_kept_frames_ground_truth_and_differences(serial, options)
     hidden = base.world.hidden_space
     motions = set()
     checked = 0
+    signals = []
     for i in range(EPISODES):
         with h5py.File(serial / f"episodes/ep-{i:06d}.h5", "r") as f:
             meta = json.loads(f.attrs["meta"])
@@ -154,8 +155,12 @@ def test_episode_holds_kept_frames_ground_truth_and_differences(serial, options)
                         # float16 storage: agree to its rounding of the two images
                         np.testing.assert_allclose(g["diff"][b][:r, :c][v], d[v], atol=2e-3)
                         checked += 1
-            assert meta["signal_relative"] is None or meta["signal_relative"] >= 0
+            signals.append(meta["signal_relative"])
     assert motions <= {"random", "sweep_x"}
+    # the signal probe (signal_probes = 1) measured the person's change of the walls: small
+    # but not nothing (None only where the probed step had no wall)
+    assert any(v is not None for v in signals)
+    assert all(v is None or 0 < v < 0.2 for v in signals), signals
     assert checked > 0
 
 
@@ -207,9 +212,11 @@ def _free_port() -> int:
 @pytest.fixture
 def ray_head(monkeypatch):
     """A Ray head on 127.0.0.1 in its own process group (stopped by its group id after),
-    with a token of its own that this test's driver presents (Ray's token authentication)."""
-    pytest.importorskip("ray")
+    with a token of its own that this test's driver presents (Ray's token authentication).
+    Ray is in the ``dev`` extra the tests install: a missing Ray fails here, not skips."""
     import secrets
+
+    import ray  # noqa: F401
 
     ray_bin = Path(PYTHON).with_name("ray")
     port = _free_port()
@@ -300,15 +307,34 @@ def test_resuming_with_other_options_is_refused(serial, options, tmp_path):
 
 
 def test_network_dataset_reads_the_generated_episodes(serial):
+    import h5py
+
     from perception.nlos.data import NlosStepDataset, collate, normalisation_from
     from perception.nlos.options import preset
 
     opts = preset("tiny")
     ds = NlosStepDataset(serial, opts.net, planes_per_step=3)
-    assert len(ds) > 0
-    batch = collate([ds[i] for i in range(len(ds))], normalisation_from(ds), 256)
-    assert np.isfinite(batch.position.numpy()).all()
-    assert batch.packed is not None
+    # one item per step with a plane, over all episodes (the files' documented layout)
+    truth = {}
+    for f in sorted((serial / "episodes").glob("ep-*.h5")):
+        with h5py.File(f, "r") as h:
+            index = int(f.stem.split("-")[1])
+            truth[index] = (h["steps/plane_count"][:], h["steps/person_position"][:])
+    assert len(ds) == sum(int((count > 0).sum()) for count, _ in truth.values()) > 0
+    # each plane's target (u along the wall, n off it) is the person's floor point
+    for i in range(len(ds)):
+        episode, step, _ = ds.items[i]
+        sample = ds[i]
+        for plane, (u, n) in zip(ds.read_planes(i), sample.position):
+            T = np.asarray(plane.world_from_plane)
+            floor = T[:3, 3] + u * T[:3, 0] + n * T[:3, 2]
+            np.testing.assert_allclose(floor[:2], truth[episode][1][step][:2], atol=1e-4)
+    norm = normalisation_from(ds)
+    batch = collate([ds[i] for i in range(len(ds))], norm, 256)
+    assert batch.num_steps == len(ds)
+    np.testing.assert_allclose(norm.decode_position(batch.position.numpy()),
+                               np.concatenate([ds[i].position for i in range(len(ds))]),
+                               atol=1e-4)
     ds.close()
 
 

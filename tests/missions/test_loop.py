@@ -227,9 +227,7 @@ def test_the_pilot_starts_beside_the_loop_and_its_error_reaches_the_loop():
     pilot = SlowPilot()
     loop = ClosedLoop(None, _FakeSource(latest=0), None, pilot)
     assert not loop._pilot_started()
-    began = time.monotonic()
-    loop._start_pilot()
-    assert time.monotonic() - began < 0.1  # the camera steps go on meanwhile
+    loop._start_pilot()  # returns while the pilot is held back: the camera steps go on
     assert not loop._pilot_started()
     pilot.release.set()
     assert loop._pilot_started(wait_s=2.0)
@@ -257,8 +255,7 @@ def test_the_hidden_space_centre_becomes_the_nlos_prior_unless_set():
     from missions.loop import with_hidden_centre
     from perception.pipeline import NlosStageOptions
 
-    if "hidden_center" not in NlosStageOptions.model_fields:
-        pytest.skip("this checkout's NLOS stage has no hidden_center prior")
+    assert "hidden_center" in NlosStageOptions.model_fields
     o = with_hidden_centre(PipelineOptions(), np.array([1.5, 5.65]))
     assert o.nlos.hidden_center == (1.5, 5.65)
     mine = PipelineOptions.model_validate({"nlos": {"hidden_center": [0.0, 4.0]}})

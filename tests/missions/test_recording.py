@@ -7,6 +7,7 @@ import math
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -326,11 +327,26 @@ def test_decimation_and_image_formats(tmp_path):
     assert np.array_equal(decode_image(m.schema, m.message), steps[0].packet.color.image)
 
 
-def test_a_slow_writer_drops_images_not_poses(tmp_path):
+def test_a_slow_writer_drops_images_not_poses(tmp_path, monkeypatch):
+    # the writer stalls on its first camera step until the run closes (a disk that cannot
+    # keep up, on any host): with a queue of 1 every later step's images are dropped
+    gate = threading.Event()
+    write_camera, close = McapRecorder._write_camera, McapRecorder.close
+
+    def stalled(self, *args):
+        gate.wait(30.0)
+        return write_camera(self, *args)
+
+    def opening(self, summary):
+        gate.set()
+        return close(self, summary)
+
+    monkeypatch.setattr(McapRecorder, "_write_camera", stalled)
+    monkeypatch.setattr(McapRecorder, "close", opening)
     rec, _steps, *_ = record(tmp_path, RecordingOptions(queue_max=1), n=60)
     topics = RecordingReader(rec.path).topics()
     images = topics.get("/camera/infra1/image_rect_raw/compressed", ("", 0))[1]
-    assert rec.stats["images_dropped"] > 0
+    assert rec.stats["images_dropped"] >= 57  # all but the first two or three
     assert images + rec.stats["images_dropped"] == 60
     assert topics["/pathfinder/vio/pose"][1] == 60 and topics["/camera/imu"][1] == 600
 
@@ -367,10 +383,9 @@ KILLED = textwrap.dedent("""
     rec.start(RunInfo(rig(), SourceInfo("sim", RATE, True), 0.0))
     for k, (s, p) in enumerate(zip(steps, poses)):
         rec.camera_step(s, p, None)
-        if k == 40:
-            while not rec._queue.empty():
+        if k == 40:  # on the disk up to step 38 at least (the flush comes every 2 steps)
+            while rec._last_flush < 38 / RATE:
                 time.sleep(0.01)
-            time.sleep(0.3)
             print("written", flush=True)
         time.sleep(0.002)
     time.sleep(60)

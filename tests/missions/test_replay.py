@@ -173,11 +173,19 @@ def test_a_truncated_recording_still_replays(live, tmp_path):
     data = path.read_bytes()
     part.write_bytes(data[:len(data) // 2])  # what a killed run leaves
     src = ReplaySource(part)
-    assert 0 < src.steps < len(live[2])
+    steps = live[2]
+    assert 0 < src.steps < len(steps)
     src.start()
-    for k in range(src.steps):
-        src.read(k)
-    src.close()
+    try:
+        # the steps that survived are the first ones recorded, whole
+        for k in range(src.steps):
+            got, want = src.read(k).packet, steps[k].packet
+            assert got.t == want.t
+            assert np.array_equal(got.stereo.left, want.stereo.left)
+            assert np.array_equal(got.stereo.right, want.stereo.right)
+            assert [s.t for s in got.imu] == pytest.approx([s.t for s in want.imu], abs=1e-9)
+    finally:
+        src.close()
 
 
 # ============================================================================ foreign bags

@@ -149,7 +149,7 @@ def test_complete_steps_only_and_in_order(flying):
     while source.latest_index() < ahead + 2:
         threading.Event().wait(0.01)
     source.read(ahead + 1, full=False)  # complete already: no wait
-    assert source.last_wait_s < 0.01
+    assert source.last_wait_s == 0.0
     with pytest.raises(MissionsError, match="increasing order"):
         source.read(k)
     with pytest.raises(MissionsError, match="no telemetry"):
@@ -188,7 +188,7 @@ def test_a_prefetched_step_is_the_step_a_read_renders(flying):
         threading.Event().wait(0.01)
     source.prefetch(ahead + 1, full=True)
     source.read(ahead + 1, full=True)  # complete before the prefetch began: no idle time
-    assert source.last_wait_s < 0.005
+    assert source.last_wait_s == 0.0
     # the read reports the rendering's own time, and that the render thread did it
     assert source.last_prefetched and 0.0 < source.last_render_s < 5.0
     source.read(ahead + 2, full=False)

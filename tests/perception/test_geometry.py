@@ -90,7 +90,7 @@ def test_camera_fov_and_projection():
     assert np.isclose(edge[0], cam.cx + 320)
     half = cam.scaled(320, 240)
     assert np.isclose(half.hfov_deg, 69.0) and np.isclose(half.fx, cam.fx / 2)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="camera size must be positive, got 0x10"):
         PinholeCamera(0, 10, 1, 1, 0, 0)
 
 

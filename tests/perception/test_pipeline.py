@@ -75,7 +75,9 @@ def test_vio_runs_on_every_packet_and_estimation_at_two_hertz(sim, estimator):
     # VIO estimates the pose in the world frame it was started in
     err = np.linalg.norm(steps[-1].pose.world_from_body[:3, 3]
                          - packets[-1][1].world_from_body[:3, 3])
-    assert err < 0.5
+    # (measured 0.10 m after 0.88 m of flight, most of it from the first second's
+    # initialisation; a VIO that lost track is metres off)
+    assert err < 0.2
 
 
 def test_difference_images_span_consecutive_estimation_steps(sim, estimator):

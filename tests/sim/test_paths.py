@@ -215,7 +215,7 @@ def _rays_reaching(rs, cams, pts):
     return int((~rs.occluded(s, e)).sum())
 
 
-@pytest.mark.parametrize("name", ["default", "corner"])
+@pytest.mark.parametrize("name", [p.stem for p in shipped_scenarios()])
 def test_no_sight_line_from_the_flight_space_reaches_the_walking_person(name):
     sc = load_scenario(name)
     s = _scene(name)

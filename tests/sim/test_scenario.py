@@ -70,7 +70,8 @@ def test_inconsistent_geometry_is_refused_naming_the_section(tmp_path):
         load_scenario(p)
 
 
-def test_every_shipped_scenario_has_a_flight_space_and_hides_the_person():
+def test_every_shipped_scenario_has_a_flight_space_and_hiding_on():
+    # (that the flight space then sees no part of the walking person: tests/sim/test_paths.py)
     for p in shipped_scenarios():
         sc = load_scenario(p)
         assert sc.world.flight_space is not None and sc.path.hidden, p.stem

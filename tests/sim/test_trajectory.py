@@ -162,11 +162,16 @@ def test_sweeps_go_back_and_forth_one_metre_at_one_metre_per_second(scene, patte
 def test_fast_yaw_segments_add_full_turns(scene):
     base = _traj(scene, 4)
     fast = _traj(scene, 4, fast_yaw_segments=2)
-    t = np.linspace(0, 20, 4001)
-    dyaw = fast.angles(t)[:, 0] - base.angles(t)[:, 0]
-    assert abs(dyaw[-1]) == pytest.approx(0.0, abs=1e-9) or \
-        round(abs(dyaw[-1]) / (2 * math.pi)) in (1, 2)
-    assert np.abs(np.diff(dyaw)).max() > 0  # the turns happen
+    t = np.linspace(0, 20, 4001)  # 5 ms apart
+    dyaw = np.unwrap(fast.angles(t)[:, 0] - base.angles(t)[:, 0])
+    # two separate turns, each a whole +-360 deg in 1 s (360 deg/s mean), nothing between
+    turning = np.abs(np.diff(dyaw)) > 1e-12
+    edges = np.flatnonzero(np.diff(np.r_[0, turning.astype(int), 0]))
+    runs = edges.reshape(-1, 2)
+    assert len(runs) == 2
+    for a, b in runs:
+        assert abs(dyaw[b] - dyaw[a]) == pytest.approx(2 * math.pi, abs=1e-6)
+        assert (b - a) * 0.005 == pytest.approx(1.0, abs=0.011)
     rate = np.abs(fast.states(t).angular_velocity[:, 2])
     assert rate.max() > math.radians(360)  # the peak of a smootherstep turn at 360 deg/s mean
 

@@ -13,6 +13,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from flight import signing
 from flight.sitl import SitlVehicle
+from flight.statustext import StatusTextAssembler
 
 #: High-rate streams a test usually does not need (saves CPU on a shared machine).
 NOISY = (mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink.MAVLINK_MSG_ID_ATTITUDE,
@@ -102,6 +103,20 @@ class Client:
                 return None
             if cond is None or cond(m):
                 return m
+
+    def recv_text(self, cond, timeout: float = 5.0) -> str | None:
+        """The next whole STATUSTEXT text (its MAVLink 2 chunks put together) satisfying
+        ``cond``, within ``timeout`` vehicle s."""
+        texts = StatusTextAssembler()
+        end = self.vehicle.clock() + timeout
+        while True:
+            left = end - self.vehicle.clock()
+            m = self.recv("STATUSTEXT", max(left, 0.0))
+            if m is None:
+                return None
+            for _, text in texts.add(m.severity, m.text, m.id, m.chunk_seq):
+                if cond(text):
+                    return text
 
     def collect(self, kind: str | list[str], duration: float) -> list:
         """All messages of ``kind`` over ``duration`` vehicle seconds."""

@@ -57,7 +57,8 @@ def test_bad_options_are_one_line_errors(capsys):
                          (("--param", "MPC_XY_CRUISE"), "NAME=NUMBER")):
         code, err = run(capsys, "--instance", str(instance), *args)
         assert code == 2, args
-        assert "pathfinder: error:" in err and needle in err
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+        assert err.startswith("pathfinder: error:") and needle in err
 
 
 def test_world_readable_key_and_busy_port_are_user_errors(capsys, tmp_path):

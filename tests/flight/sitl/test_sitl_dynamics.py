@@ -108,7 +108,11 @@ def test_ground_keeps_the_vehicle_level_and_stops_sliding():
 
 
 def test_nan_command_is_motor_off():
-    quad = airborne(rotor=500.0)
-    quad.step([math.nan] * 4, DT)
-    assert all(w < 500.0 for w in quad.state.rotor_speed)
-    assert all(math.isfinite(v) for v in quad.state.position)
+    # a NaN command steps exactly like a zero command (motors off), on any rotor mix
+    quad, off = airborne(rotor=500.0), airborne(rotor=500.0)
+    for _ in range(20):
+        quad.step([math.nan, 0.6, math.nan, 0.6], DT)
+        off.step([0.0, 0.6, 0.0, 0.6], DT)
+    assert quad.state.rotor_speed == pytest.approx(off.state.rotor_speed, abs=1e-12)
+    assert quad.state.rotor_speed[0] < 500.0 and quad.state.rotor_speed[1] > 500.0
+    assert quad.state.position == pytest.approx(off.state.position, abs=1e-12)

@@ -30,7 +30,7 @@ def vehicle():
 @pytest.fixture(scope="module")
 def system(vehicle):
     sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
-    sdk.add_any_connection(vehicle.ports.api_url)  # udpin://0.0.0.0:14540+N, as for PX4
+    sdk.add_any_connection(vehicle.ports.api_url)  # udpin://127.0.0.1:14540+N, as for PX4
     autopilot = sdk.first_autopilot(10.0)
     assert autopilot is not None
     yield autopilot
@@ -111,12 +111,24 @@ def test_goto_hold_and_return_to_launch(vehicle, system):
     act.takeoff()
     assert until(vehicle, lambda: vehicle.mode is FlightMode.HOLD
                  and vehicle.truth().position[2] > 1.9, 15.0)
-    lat, lon, _ = vehicle.origin.geodetic_from_world([3.0, 2.0, 0.0])
+    target = np.array([15.0, 0.0, 2.5])  # a 15 m leg east
+    lat, lon, _ = vehicle.origin.geodetic_from_world([*target[:2], 0.0])
+    start = vehicle.truth().position
     act.goto_location(lat, lon, vehicle.options.home[2] + 2.5, 0.0)  # AMSL, as for PX4
-    assert until(vehicle, lambda: np.linalg.norm(vehicle.truth().position - [3.0, 2.0, 2.5])
-                 < 0.15, 15.0)
+    # HOLD a metre into the leg: the vehicle brakes (jerk-limited, so still accelerating it
+    # takes some metres), holds short of the target, and stays
+    assert until(vehicle, lambda: np.linalg.norm(vehicle.truth().position - start) > 1.0, 10.0)
     act.hold()
-    assert vehicle.mode is FlightMode.HOLD
+    assert until(vehicle, lambda: vehicle.mode is FlightMode.HOLD
+                 and np.linalg.norm(vehicle.truth().velocity) < 0.05, 10.0)
+    vehicle.wait(4.0)  # settled on the setpoint
+    held = vehicle.truth().position
+    vehicle.wait(2.0)
+    assert np.linalg.norm(vehicle.truth().position - held) < 0.05
+    assert np.linalg.norm(held - target) > 4.0  # (measured: 8.3-8.6 m along)
+    act.goto_location(lat, lon, vehicle.options.home[2] + 2.5, 0.0)
+    assert until(vehicle, lambda: np.linalg.norm(vehicle.truth().position - target) < 0.15,
+                 30.0)
     act.return_to_launch()
     assert until(vehicle, lambda: not tel.armed(), 30.0)
     home_ned = vehicle.call(lambda ap: ap.home_ned)  # where it armed (this module's vehicle

@@ -116,7 +116,12 @@ def test_fence_and_rally_plans(client, vehicle):
     # A polygon whose vertex count is wrong is not a polygon.
     broken = [item(i, 5001, *latlon(x, y), 0.0, params=(5, 0, 0, 0), frame=5, mission_type=1)
               for i, (x, y) in enumerate(corners)]
-    assert client.upload(broken, mission_type=1).type != mavlink.MAV_MISSION_ACCEPTED
+    assert client.upload(broken, mission_type=1).type == mavlink.MAV_MISSION_INVALID
+    # the whole reason, in MAVLink 2 chunks (it is longer than one STATUSTEXT's 50 bytes)
+    text = client.recv_text(lambda t: "fence item" in t)
+    assert text == ("Mission rejected: fence item 0: polygon needs >= 3 vertices and "
+                    "param1 = its vertex count, got 5.0")
+    assert len(download(client, 1)) == 4  # the old fence is kept
     rally = [item(0, mavlink.MAV_CMD_NAV_RALLY_POINT, *latlon(5, 0), 0.0, frame=6,
                   mission_type=2)]
     assert client.upload(rally, mission_type=2).type == mavlink.MAV_MISSION_ACCEPTED

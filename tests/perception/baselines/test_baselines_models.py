@@ -118,6 +118,11 @@ def test_shipped_weights_load_and_read_the_data_sets_frames():
         # trained with the centre-offset target: a validation RMSE below the room centre's
         m = config["metrics"]
         assert m["val_rmse_x_m"] < m["val_centre_rmse_x_m"]
-        y = predict_normalised(net, np.full((3, 64, 64, 3), 0.4, np.float32))
+        flat = np.full((3, 64, 64, 3), 0.4, np.float32)
+        y = predict_normalised(net, flat)
         assert y.shape == (3, 2) and np.isfinite(y).all()
+        # the weights read the frames: a brighter patch on the left moves the output
+        lit = flat.copy()
+        lit[:, 16:48, :24] += 0.2
+        assert np.abs(predict_normalised(net, lit) - y).max() > 1e-4
     assert total < 10e6  # shipped small

@@ -120,10 +120,11 @@ def test_reduced_precisions_stay_close_to_fp32(saved):
     path, _ = saved
     patches = [_patch(24, 40, 1), _patch(32, 16, 2, seed=3)]
     ref = NlosEstimator(path, InferOptions(precision="fp32")).estimate(patches)
-    for precision in ("bf16", "int8"):
+    # measured on this net: bf16 within 5 mm, int8 within 25 mm of outputs of ~3.5 m
+    for precision, tolerance_m in (("bf16", 0.02), ("int8", 0.08)):
         got = NlosEstimator(path, InferOptions(precision=precision)).estimate(patches)
-        for a, b in zip(ref, got, strict=True):
-            np.testing.assert_allclose(a.position, b.position, atol=0.05 * NORM.position_scale)
+        gap = max(np.abs(a.position - b.position).max() for a, b in zip(ref, got, strict=True))
+        assert 1e-6 < gap < tolerance_m, (precision, gap)  # reduced, and close
 
 
 def test_estimator_bad_input(saved):

@@ -52,12 +52,16 @@ def test_training_learns_the_planted_signal(synthetic_dataset, tmp_path):
     # The best checkpoint carries the normalisation and predicts in metres.
     _, config = read_checkpoint(run / "best.safetensors")
     assert config["normalisation"]["position_scale"] == 7.0
+    # On the held-out episodes the estimator's world-frame metres reproduce the validation
+    # figure (a normalised or mis-scaled output would be off by the room's 7 m).
     est = NlosEstimator(run / "best.safetensors", InferOptions(precision="fp32"))
-    ds = NlosStepDataset(synthetic_dataset, est.opts.net, episodes=[0], verify=False)
-    got = est.estimate(ds.read_planes(0))
+    episodes = json.loads((run / "run.json").read_text())["episodes"]["val"]
+    ds = NlosStepDataset(synthetic_dataset, est.opts.net, episodes=episodes, verify=False)
+    got = np.concatenate([[e.position for e in est.estimate(ds.read_planes(i))]
+                          for i in range(len(ds))])
     want, _ = ds.targets()
-    assert len(got) == 3 and all(np.isfinite(e.position).all() for e in got)
-    assert np.abs(got[0].position - want[0]).max() < 7.0  # metres, the room's scale
+    rmse = float(np.sqrt(np.mean(np.sum((got - want) ** 2, 1))))
+    assert rmse == pytest.approx(result["rmse_position_m"], rel=1e-3)
 
 
 def test_resume_continues_exactly_like_an_uninterrupted_run(small_dataset, tmp_path):

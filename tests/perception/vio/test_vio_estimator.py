@@ -95,3 +95,10 @@ def test_consistency_option_changes_only_the_linearisation(moving_seq):
     E = np.array([e.world_from_body for e in est if e.healthy])
     truth = moving_seq.truth[[i for i, e in enumerate(est) if e.healthy]]
     assert trajectory_errors(E, truth).drift_percent < 1.0
+    # Same propagation, same first update (the first estimates are the current ones); they
+    # part only once FEJ keeps a Jacobian at an older estimate than the plain EKF's.
+    _, fej = run(moving_seq)
+    gap = [np.abs(a.world_from_body - b.world_from_body).max() for a, b in zip(fej, est)]
+    first = next(i for i, g in enumerate(gap) if g > 1e-9)
+    ready = next(i for i, e in enumerate(est) if e.healthy)
+    assert first > ready and max(gap) > 1e-6
