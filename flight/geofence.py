@@ -152,6 +152,11 @@ class Geofence:
                   max_altitude_m: float | None = None) -> Geofence:
         """Build from a QGC ``.plan`` ``geoFence`` section; raises ``KeyError``, ``TypeError``
         or ``ValueError`` with a dotted location (e.g. ``polygons[0].polygon[2]``)."""
+        if not isinstance(section, dict):
+            raise TypeError(f"expected an object with 'polygons' and 'circles', got {section!r}")
+        for key in ("polygons", "circles"):
+            if not isinstance(section.get(key) or [], list):
+                raise TypeError(f"{key}: expected a list, got {section[key]!r}")
         polygons, circles = [], []
         for i, entry in enumerate(section.get("polygons", []) or []):
             loc = f"polygons[{i}]"

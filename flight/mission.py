@@ -328,7 +328,12 @@ def load_mission(path: str | Path, home: GeodeticHome | None = None,
     if not path.is_file():
         raise MissionFileError(f"{path}: no such file")
     suffix = path.suffix.lower()
-    text = path.read_text(encoding="utf-8")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise MissionFileError(f"{path}: not a UTF-8 text file") from None
+    except OSError as err:
+        raise MissionFileError(f"{path}: cannot read: {err.strerror or err}") from None
     if suffix == ".plan":
         try:
             data = json.loads(text)
@@ -374,8 +379,14 @@ def plan_from_dict(data: Any, source: str = "<plan>",
     if not isinstance(raw_items, list):
         raise fail("mission.items: missing field (expected a list)")
 
-    fence = Geofence(max_altitude_m=max_altitude_m)
+    try:
+        fence = Geofence(max_altitude_m=max_altitude_m)
+    except ValueError as err:
+        raise fail(str(err)) from None
     if data.get("geoFence") is not None:
+        if not isinstance(data["geoFence"], dict):
+            raise fail(f"geoFence: expected an object with 'polygons' and 'circles', "
+                       f"got {data['geoFence']!r}")
         try:
             fence = Geofence.from_plan(data["geoFence"], home, max_altitude_m)
         except (KeyError, TypeError, ValueError) as err:
@@ -608,6 +619,9 @@ def mission_from_dict(data: Any, source: str = "<mission>",
         kind = raw.get("type") if isinstance(raw, dict) else None
         if kind is None:
             raise MissionFileError(f"{source}: {loc}.type: missing field")
+        if not isinstance(kind, str):
+            raise MissionFileError(f"{source}: {loc}.type: expected a string naming the item "
+                                   f"type, got {kind!r} (supported: {', '.join(_ITEM_TYPES)})")
         if kind not in _ITEM_TYPES:
             raise MissionFileError(f"{source}: {loc}.type: unknown item type {kind!r} "
                                    f"(supported: {', '.join(_ITEM_TYPES)})")

@@ -94,7 +94,14 @@ def create_key(path: str | Path, key: bytes | None = None) -> bytes:
     if path.exists():
         raise SigningKeyError(f"{path}: already exists; refusing to overwrite a signing key")
     directory = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=directory)
+    if not directory.is_dir():  # not made for the user: a typo would hide the key elsewhere
+        raise SigningKeyError(f"{path}: the directory {directory} does not exist (or is not a "
+                              "directory); create it first")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=directory)
+    except OSError as err:
+        raise SigningKeyError(f"{path}: cannot write a key in {directory}: "
+                              f"{err.strerror}") from None
     try:
         os.fchmod(fd, 0o600)
         with os.fdopen(fd, "w", encoding="ascii") as f:

@@ -538,10 +538,29 @@ def _ray_available() -> bool:
     return True
 
 
+def _is_loopback(address: str) -> bool:
+    """Whether a Ray address ``HOST:PORT`` (or ``ray://HOST:PORT``) names this machine's
+    loopback interface."""
+    import ipaddress
+
+    host = address.split("://", 1)[-1].rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def _ray(options: dict, groups: list[list[int]], workers: int, address: str | None
          ) -> Iterator[tuple[dict, bytes]]:
     """Scene groups as Ray tasks: a local cluster on 127.0.0.1, or the one at ``address``."""
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no telemetry: loopback only
+    if address is None or _is_loopback(address):
+        # Ray replaces a loopback address by this machine's network address (the one that
+        # routes to public DNS servers) for all its services, unless multi-node clusters are
+        # off; a cluster on this machine stays on 127.0.0.1 so. (Read when Ray is imported.)
+        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     import ray
 
     started = False
@@ -653,24 +672,83 @@ def _check_existing(out: Path, config: dict[str, Any]) -> dict[str, Any]:
     return written
 
 
+def _check_out(out: Path) -> None:
+    """Refuse an output that is not a data set directory to be: a file, a path under a file,
+    or a non-empty directory without a manifest. (An interrupted run always has its
+    manifest: ``DatasetWriter`` writes it before the first episode.)"""
+    from perception.nlos.data import MANIFEST
+
+    if out.exists() and not out.is_dir():
+        raise DatasetGenerationError(f"--out {out}: exists and is not a directory")
+    parent = out.absolute()
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise DatasetGenerationError(f"--out {out}: cannot be created, {parent} is not a "
+                                     "directory")
+    if out.is_dir() and not (out / MANIFEST).is_file() and any(out.iterdir()):
+        raise DatasetGenerationError(
+            f"--out {out}: is not empty and holds no data set (no {MANIFEST}); give a new or "
+            "empty directory, or the directory of the data set to resume")
+
+
+def _remove_if_empty(out: Path, created: bool) -> None:
+    """Undo a new data set's directory when its run wrote no episode: its manifest (of no
+    episodes, it would pass ``dataset info``), ``episodes/`` and, if this run made it, the
+    directory. Anything else found there is left."""
+    from perception.nlos.data import MANIFEST
+
+    if any(out.glob("episodes/ep-*.h5")):
+        return  # a complete file the manifest may not list yet: resuming adopts it
+    (out / MANIFEST).unlink(missing_ok=True)
+    for d in [out / "episodes", *([out] if created else [])]:
+        try:
+            d.rmdir()
+        except OSError:  # absent, or not empty: not ours to remove
+            pass
+
+
 def generate(opts: GenerateOptions, episodes: int, out: str | Path, *, workers: int = 1,
              ray_address: str | None = None, backend: str = "auto", progress: bool = True,
              on_episode: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
-    """Generate (or resume) episodes ``0 .. episodes-1`` into ``out``; returns a summary."""
-    from perception.nlos.data import DatasetError, DatasetWriter, sha256_file
+    """Generate (or resume) episodes ``0 .. episodes-1`` into ``out``; returns a summary. A
+    new data set whose run fails before its first episode (no Ray cluster there, Ctrl-C)
+    leaves no directory behind."""
+    from perception.nlos.data import MANIFEST, DatasetError, DatasetWriter
 
     if episodes < 1:
         raise DatasetGenerationError(f"--episodes must be at least 1, got {episodes}")
     if workers < 1:
         raise DatasetGenerationError(f"--workers must be at least 1, got {workers}")
-    base = load_base_scenario(opts)
     out = Path(out)
+    _check_out(out)
+    base = load_base_scenario(opts)
     config = _check_existing(out, manifest_config(opts, base))
+    fresh, created = not (out / MANIFEST).is_file(), not out.exists()
     try:
         writer = DatasetWriter(out, scenario=base.name, seed=opts.seed, config=config,
                                compression=opts.compression, image_dtype=opts.image_dtype)
     except DatasetError as err:
         raise DatasetGenerationError(str(err)) from None
+    except OSError as err:
+        raise DatasetGenerationError(f"--out {out}: cannot write the data set there: "
+                                     f"{err}") from None
+    try:
+        return _generate(writer, opts, episodes, workers, ray_address, backend, progress,
+                         on_episode)
+    except BaseException:
+        if fresh and not writer.done:
+            _remove_if_empty(out, created)
+        raise
+
+
+def _generate(writer: Any, opts: GenerateOptions, episodes: int, workers: int,
+              ray_address: str | None, backend: str, progress: bool,
+              on_episode: Callable[[dict[str, Any]], None] | None) -> dict[str, Any]:
+    """``generate`` once the writer is open."""
+    from perception.nlos.data import sha256_file
+
+    out = writer.root
     todo = writer.pending(range(episodes))
     backend = backend_for(workers, ray_address, backend) if todo else "none"
     groups = groups_of(opts, todo)
@@ -721,15 +799,19 @@ def generate(opts: GenerateOptions, episodes: int, out: str | Path, *, workers: 
             "steps_per_s": done_steps / elapsed if done_steps and elapsed > 0 else None}
 
 
-def summarise(root: str | Path) -> dict[str, Any]:
-    """Statistics of a data set from its manifest and episode files (``dataset info``)."""
+def summarise(root: str | Path, verify: bool = True) -> dict[str, Any]:
+    """Statistics of a data set from its manifest and episode files (``dataset info``);
+    ``verify``: check every episode's checksum first (statistics of a damaged file would
+    pass for the data set's)."""
     import h5py
 
-    from perception.nlos.data import DatasetError, read_manifest
+    from perception.nlos.data import DatasetError, read_manifest, verify_dataset
 
     root = Path(root)
     try:
         m = read_manifest(root)
+        if verify:
+            verify_dataset(root, m["episodes"])
     except DatasetError as err:
         raise DatasetGenerationError(str(err)) from None
     steps = planes = 0
@@ -738,9 +820,14 @@ def summarise(root: str | Path) -> dict[str, Any]:
     for e in m["episodes"]:
         steps += int(e.get("steps", 0))
         planes += int(e.get("planes", 0))
-        with h5py.File(root / e["file"], "r") as f:
-            meta = json.loads(f.attrs.get("meta", "{}"))
-            shape = f["planes/shape"][:]
+        path = root / e["file"]
+        try:
+            with h5py.File(path, "r") as f:
+                meta = json.loads(f.attrs.get("meta", "{}"))
+                shape = f["planes/shape"][:]
+        except (OSError, KeyError, ValueError) as err:  # missing, truncated, not HDF5
+            raise DatasetGenerationError(f"{path}: not a readable episode file ({err}); "
+                                         f"regenerate episode {e['index']}") from None
         sizes.extend(shape.tolist())
         motions[meta.get("motion", "?")] = motions.get(meta.get("motion", "?"), 0) + 1
         if meta.get("signal_relative") is not None:

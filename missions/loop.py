@@ -808,7 +808,10 @@ class BuiltinSitl:
         try:
             SitlOptions(speed=self.speed, instance=self.instance)
         except pydantic.ValidationError as err:
-            raise MissionsError(f"built-in SITL: {err}") from None
+            flags = {"speed": "--speed", "instance": "--instance"}
+            why = "; ".join(f"{flags.get(str(e['loc'][0]), e['loc'][0])}: {e['msg']}"
+                            for e in err.errors())
+            raise MissionsError(f"built-in SITL: {why}") from None
         self._err = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115 - closed in stop()
         cmd = [sys.executable, "-m", "missions.cli.main", "sitl", "--speed", repr(self.speed),
                "--instance", str(self.instance)]

@@ -48,9 +48,10 @@ PNG encoding or the disk); chunks are flushed (and fsync'd) every ``flush_period
 time into ``NAME.mcap.part``; ``close`` -- also after Ctrl-C or an error -- writes the MCAP
 summary and renames the file to ``NAME.mcap``. A process killed outright leaves the
 ``.part`` with every flushed chunk: :class:`RecordingReader` reads it, and
-:func:`recover_recording` rewrites it into a complete file. If the writer falls behind by more
-than ``queue_max`` steps, the images of further steps are dropped (counted in the stats) and
-poses, IMU and estimates are still written.
+:func:`recover_recording` rewrites it into a complete file; both check every chunk's CRC
+(and the summary's), so a damaged file is an error naming it, never taken for a truncated
+one. If the writer falls behind by more than ``queue_max`` steps, the images of further steps
+are dropped (counted in the stats) and poses, IMU and estimates are still written.
 """
 
 from __future__ import annotations
@@ -65,6 +66,7 @@ import queue
 import struct
 import threading
 import time
+import zlib
 from collections import Counter
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
@@ -943,32 +945,115 @@ class RecordedMessage:
         return json.loads(self.message.data)
 
 
+#: The 8 bytes every MCAP file starts (and a complete one ends) with.
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+#: A Footer record: opcode, length, summary start, summary offset start, summary CRC.
+_FOOTER = struct.Struct("<BQQQI")
+
+
+class _EndWatch:
+    """A binary file's reads, noting whether one came back short: an error after that is the
+    file ending inside a record (a truncation), any other one a corruption."""
+
+    def __init__(self, f: Any) -> None:
+        self._f = f
+        self.hit_end = False
+
+    def read(self, n: int = -1) -> bytes:
+        data = self._f.read(n)
+        if n is not None and 0 <= n != len(data):
+            self.hit_end = True
+        return data
+
+
+def _corrupt(path: Path, err: BaseException) -> MissionsError:
+    return MissionsError(f"{path}: corrupt recording, not a truncated one ({err})")
+
+
+def _check_magic(path: Path) -> None:
+    """MissionsError unless ``path`` starts as an MCAP file does."""
+    with open(path, "rb") as f:
+        head = f.read(len(MCAP_MAGIC))
+    if head != MCAP_MAGIC:
+        raise MissionsError(f"{path}: not an MCAP recording (it does not start with the MCAP "
+                            f"magic bytes; {path.stat().st_size} bytes)")
+
+
 class RecordingReader:
     """An MCAP file opened for reading: a finished recording, or the ``.part`` of a killed
-    run (then read linearly up to its last complete record)."""
+    run (then read linearly up to its last complete record).
 
-    def __init__(self, path: str | Path) -> None:
-        from mcap.reader import make_reader
+    Every chunk's CRC is checked (at open unless ``verify=False``, and again as messages are
+    read): a corrupted file is a MissionsError naming it, while a file that merely ends inside
+    a record (a killed run's ``.part``) reads up to there."""
 
+    def __init__(self, path: str | Path, verify: bool = True) -> None:
         self.path = Path(path)
         if not self.path.is_file():
             raise MissionsError(f"{self.path}: no such recording")
-        try:
-            with open(self.path, "rb") as f:
-                reader = make_reader(f)
-                summary = reader.get_summary()
-        except Exception:  # noqa: BLE001 - no footer/summary: a truncated file
-            summary = None
+        _check_magic(self.path)
+        summary = self._read_summary()
         self.complete = summary is not None
         self._summary = summary
         self.metadata: dict[str, dict[str, str]] = {}
         self._counts: dict[str, tuple[str, int]] | None = None
         if self.complete:
-            with open(self.path, "rb") as f:
-                for m in make_reader(f).iter_metadata():
-                    self.metadata[m.name] = dict(m.metadata)
+            from mcap.reader import make_reader
+
+            try:
+                with open(self.path, "rb") as f:
+                    for m in make_reader(f).iter_metadata():
+                        self.metadata[m.name] = dict(m.metadata)
+            except Exception as err:  # noqa: BLE001 - mcap raises several unrelated types
+                raise _corrupt(self.path, err) from None
+            if verify:
+                self.verify()
         else:
-            self._scan_partial()
+            self._scan_partial()  # a full pass, checking every chunk
+
+    def _read_summary(self) -> Any:
+        """The summary section of a complete file (footer and magic at the end), None for a
+        truncated one or one without a summary; a damaged summary is an error."""
+        from mcap.opcode import Opcode
+        from mcap.reader import make_reader
+
+        size = self.path.stat().st_size
+        if size < 2 * len(MCAP_MAGIC) + _FOOTER.size:
+            return None
+        with open(self.path, "rb") as f:
+            f.seek(size - len(MCAP_MAGIC))
+            if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                return None  # no footer: a truncated file
+            try:
+                f.seek(size - len(MCAP_MAGIC) - _FOOTER.size)
+                op, _, start, _, crc = _FOOTER.unpack(f.read(_FOOTER.size))
+                if op != Opcode.FOOTER or start > size:
+                    raise ValueError("no footer record before the closing magic bytes")
+                if start and crc:
+                    # the summary CRC covers the summary and the footer up to the CRC itself
+                    f.seek(start)
+                    got = zlib.crc32(f.read(size - len(MCAP_MAGIC) - 4 - start))
+                    if got != crc:
+                        raise ValueError(f"crc validation failed in the summary, expected: "
+                                         f"{crc}, calculated: {got}")
+                f.seek(0)
+                return make_reader(f).get_summary()
+            except Exception as err:  # noqa: BLE001 - mcap raises several unrelated types
+                raise _corrupt(self.path, err) from None
+
+    def verify(self) -> None:
+        """Check every chunk's CRC by one pass through the file (MissionsError if one fails;
+        a truncated file was checked when opened)."""
+        from mcap.stream_reader import StreamReader
+
+        if not self.complete:
+            return
+        with open(self.path, "rb") as f:
+            try:
+                for _ in StreamReader(f, skip_magic=False, validate_crcs=True).records:
+                    pass
+            except Exception as err:  # noqa: BLE001 - mcap raises several unrelated types
+                raise _corrupt(self.path, err) from None
 
     # ------------------------------------------------------------------ metadata
     @property
@@ -1019,22 +1104,28 @@ class RecordingReader:
         """Decoded messages (of ``topics``, or all) in log-time order (file order for a
         truncated file, which our recorder writes in time order)."""
         from mcap.reader import NonSeekingReader, make_reader
+        from mcap.stream_reader import CRCValidationError
         from mcap_ros2.decoder import DecoderFactory
 
         topics = None if topics is None else list(topics)
         with open(self.path, "rb") as f:
+            watch = _EndWatch(f)
             if self.complete:
-                it = make_reader(f, decoder_factories=[DecoderFactory()]) \
+                it = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()]) \
                     .iter_decoded_messages(topics=topics, log_time_order=True)
             else:
-                it = NonSeekingReader(f, decoder_factories=[DecoderFactory()]) \
+                it = NonSeekingReader(watch, validate_crcs=True,
+                                      decoder_factories=[DecoderFactory()]) \
                     .iter_decoded_messages(topics=topics, log_time_order=False)
             try:
                 for schema, channel, message, decoded in it:
                     yield RecordedMessage(channel.topic, schema.name if schema else "",
                                           message.log_time / 1e9, message.log_time, decoded)
             except Exception as err:  # noqa: BLE001
-                if self.complete:
+                if isinstance(err, CRCValidationError):
+                    raise _corrupt(self.path, err) from None
+                if self.complete or not watch.hit_end:
+                    # a message that does not decode (a foreign encoding, a broken record)
                     raise MissionsError(f"{self.path}: unreadable recording: {err}") from None
                 # a truncated file ends inside a record: what came before stands
 
@@ -1047,8 +1138,9 @@ class RecordingReader:
         channels: dict[int, tuple[str, int]] = {}
         counts: Counter[int] = Counter()
         with open(self.path, "rb") as f:
+            watch = _EndWatch(f)
             try:
-                for rec in StreamReader(f, skip_magic=False).records:
+                for rec in StreamReader(watch, skip_magic=False, validate_crcs=True).records:
                     if isinstance(rec, Schema):
                         schemas[rec.id] = rec.name
                     elif isinstance(rec, Channel):
@@ -1057,7 +1149,9 @@ class RecordingReader:
                         counts[rec.channel_id] += 1
                     elif isinstance(rec, Metadata):
                         self.metadata[rec.name] = dict(rec.metadata)
-            except Exception as err:  # noqa: BLE001 - the truncation point
+            except Exception as err:  # noqa: BLE001 - the truncation point, or a corruption
+                if not watch.hit_end:
+                    raise _corrupt(self.path, err) from None
                 log.debug("%s: truncated after the last complete record (%s)", self.path, err)
         self._counts = {topic: (schemas.get(sid, ""), counts[cid])
                         for cid, (topic, sid) in channels.items()}
@@ -1077,15 +1171,17 @@ def recover_recording(part: str | Path, out: str | Path | None = None) -> Path:
         part.with_name(part.name[:-5]) if part.name.endswith(".part") else
         part.with_name(part.stem + ".recovered.mcap"))
     tmp = dst.with_name(f".{dst.name}.tmp")
+    _check_magic(part)
     n = 0
     try:
         with open(part, "rb") as f, open(tmp, "wb") as g:
+            watch = _EndWatch(f)
             w = Writer(g)
             w.start(profile="ros2", library="pathfinder recover_recording")
             schema_ids: dict[int, int] = {}
             channel_ids: dict[int, int] = {}
             try:
-                for rec in StreamReader(f, skip_magic=False).records:
+                for rec in StreamReader(watch, skip_magic=False, validate_crcs=True).records:
                     if isinstance(rec, Schema):
                         schema_ids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
                     elif isinstance(rec, Channel):
@@ -1099,6 +1195,8 @@ def recover_recording(part: str | Path, out: str | Path | None = None) -> Path:
                     elif isinstance(rec, Metadata):
                         w.add_metadata(rec.name, rec.metadata)
             except Exception as err:  # noqa: BLE001 - the truncation: keep what came before
+                if not watch.hit_end:  # a corruption: nothing to keep
+                    raise _corrupt(part, err) from None
                 log.debug("%s: truncated after %d messages (%s)", part, n, err)
             w.finish()
             g.flush()

@@ -27,6 +27,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
+from missions.errors import MissionsError
 from missions.sources.base import SourceInfo, SourceStep, SourceTruth
 from perception.camera import StereoRig
 from perception.pipeline import PipelineStep
@@ -98,8 +99,11 @@ class NullRecorder:
 
 
 class RecorderSet:
-    """Several recorders as one. A recorder that raises is logged and dropped, so a broken
-    plot or a full disk never stops the flight; ``close`` reaches every recorder."""
+    """Several recorders as one. A recorder that raises during the run is logged and dropped
+    (``failed`` lists it), so a broken plot or a full disk never stops a flight in the air;
+    ``close`` reaches every recorder still working. One that cannot ``start`` (an output
+    directory that cannot be written) stops the run before it begins instead: found out only
+    after the flight, the whole flight would be lost."""
 
     def __init__(self, recorders: Iterable[Recorder] = ()) -> None:
         self.recorders: list[Recorder] = list(recorders)
@@ -116,8 +120,23 @@ class RecorderSet:
                 self.recorders.remove(r)
 
     def start(self, run: RunInfo) -> None:
-        """Fan out."""
-        self._call("start", run)
+        """Fan out; a recorder that fails closes the ones started before it (they end their
+        files and threads) and raises: a ``MissionsError`` naming it for an ``OSError`` (the
+        output), the error itself otherwise."""
+        for i, r in enumerate(self.recorders):
+            try:
+                r.start(run)
+            except Exception as err:
+                started, self.recorders = self.recorders[:i], []
+                for s in started:
+                    try:
+                        s.close({"aborted": f"{type(r).__name__} could not start: {err}"})
+                    except Exception:  # the error that stops the run is the one to report
+                        log.exception("recorder %s failed in close", type(s).__name__)
+                if isinstance(err, OSError):
+                    raise MissionsError(f"the recorder {type(r).__name__} cannot start, so the "
+                                        f"run does not begin: {err}") from err
+                raise
 
     def camera_step(self, step: SourceStep, pose: PoseEstimate | None, vehicle: Any) -> None:
         """Fan out."""

@@ -5,6 +5,11 @@ import os
 
 import pytest
 
+# Ray clusters the tests start stay on 127.0.0.1: without this Ray swaps loopback addresses
+# for the machine's network address (missions/dataset.py does the same for its own clusters;
+# set before any test imports Ray, as Ray reads it on import).
+os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+
 
 @pytest.fixture(scope="session", autouse=True)
 def transport_cache_dir(tmp_path_factory, worker_id):

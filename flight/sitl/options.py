@@ -30,7 +30,7 @@ LOOPBACK = "127.0.0.1"
 class _Options(pydantic.BaseModel):
     # flight/ imports nothing of perception/ (the house plan), so not perception.config.Options:
     # the same rules, unknown fields are errors and values immutable.
-    model_config = pydantic.ConfigDict(extra="forbid", frozen=True)
+    model_config = pydantic.ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class SitlOptions(_Options):

@@ -233,8 +233,14 @@ def run(args: argparse.Namespace) -> dict:
 
     import torch
 
+    from perception.errors import ConfigError
     from perception.nlos.infer import cpu_has_bf16
 
+    for flag, value, least in (("--threads", args.threads, 1),
+                               ("--iterations", args.iterations, 1),
+                               ("--train-steps", args.train_steps, 0)):
+        if value < least:
+            raise ConfigError(f"{flag} must be at least {least}, got {value}")
     torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     warnings.filterwarnings("ignore", message=".*quantiz.*")

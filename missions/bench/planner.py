@@ -84,6 +84,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     if args.scenarios < 1:
         raise MissionsError("--scenarios must be at least 1")
+    if not (math.isfinite(args.speed) and 0 < args.speed <= 1000):
+        raise MissionsError(f"--speed must be a finite number in (0, 1000], got {args.speed}")
+    if not 0 <= args.instance <= 999:
+        raise MissionsError(f"--instance must be in 0..999, got {args.instance}")
     model = _config_model()
     base = model().model_dump()
     base["pipeline"]["pose_source"] = args.pose

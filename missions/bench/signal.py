@@ -65,6 +65,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     if args.episodes < 1:
         raise DatasetGenerationError(f"--episodes must be at least 1, got {args.episodes}")
+    if args.steps is not None and args.steps < 1:
+        raise DatasetGenerationError(f"--steps must be at least 1, got {args.steps}")
     if not args.cell_m > 0:
         raise DatasetGenerationError(f"--cell-m must be positive, got {args.cell_m}")
     if args.probe and args.episodes < 5:

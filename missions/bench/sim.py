@@ -67,6 +67,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     if args.frames <= 0 or args.warmup < 0:
         raise SimError("--frames must be positive and --warmup not negative")
+    for name in ("width", "height"):
+        value = getattr(args, name)
+        if not 0 < value <= 8192:  # the camera's limits; model_copy would not check them
+            raise SimError(f"--{name} must be in 1..8192, got {value}")
     if args.person_at is not None and len(args.person_at) not in (2, 3):
         raise SimError("--person-at takes X Y and an optional heading (deg)")
     scenario = load_scenario(args.scenario)

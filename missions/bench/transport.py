@@ -78,11 +78,15 @@ def run(args: argparse.Namespace) -> dict:
     import numpy as np
 
     from sim import world
+    from sim.errors import SimError
     from sim.paths import make_path
     from sim.person import Person
     from sim.scenario import load_scenario
     from sim.transport import LightTransport
 
+    for flag, value in (("--frames", args.frames), ("--reference-frames", args.reference_frames)):
+        if value < 1:  # medians and maxima of no frames
+            raise SimError(f"{flag} must be at least 1, got {value}")
     sc = load_scenario(args.scenario)
     scene = world.build_scene(sc)
     path = make_path(scene, sc.path, world.rng_for(sc.seed, world.STREAM_PATH))

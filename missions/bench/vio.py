@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import time
 from typing import Any
@@ -79,6 +80,15 @@ def _scenario(args: argparse.Namespace) -> Any:
 
     if args.duration < 1.0:
         raise MissionsError(f"--duration must be at least 1 s, got {args.duration}")
+    for name in ("width", "height"):
+        value = getattr(args, name)
+        if not 0 < value <= 8192:
+            raise MissionsError(f"--{name} must be in 1..8192, got {value}")
+    if args.fast_yaw_segments < 0:
+        raise MissionsError(f"--fast-yaw-segments must be at least 0, got "
+                            f"{args.fast_yaw_segments}")
+    if not math.isfinite(args.fast_yaw_rate_dps):
+        raise MissionsError(f"--fast-yaw-rate-dps must be finite, got {args.fast_yaw_rate_dps}")
     sc = load_scenario(args.scenario).with_seed(args.seed)
     d = sc.model_dump()
     d["duration"] = float(args.duration)

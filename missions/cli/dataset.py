@@ -49,6 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     i = actions.add_parser("info", help="print a data set's statistics as JSON")
     i.add_argument("root", help="data set directory")
+    i.add_argument("--no-verify", action="store_true",
+                   help="skip the episodes' checksums (reads every file: slow on large sets)")
     i.set_defaults(func=run_info)
 
 
@@ -80,5 +82,5 @@ def run_info(args: argparse.Namespace) -> int:
 
     from missions.dataset import summarise
 
-    print(json.dumps(summarise(args.root), indent=1))
+    print(json.dumps(summarise(args.root, verify=not args.no_verify), indent=1))
     return 0

@@ -61,6 +61,11 @@ def run_demo(args: argparse.Namespace) -> int:
 
     if not 1 <= args.frames <= 200:
         raise SimError(f"--frames must be in 1..200, got {args.frames}")
+    if args.camera is not None and not all(math.isfinite(v) for v in args.camera):
+        raise SimError(f"--camera X Y Z YAW_DEG must be finite numbers, got "
+                       f"{' '.join(f'{v:g}' for v in args.camera)}")
+    if not (math.isfinite(args.distance) and args.distance > 0):
+        raise SimError(f"--distance must be a finite number > 0 (m), got {args.distance}")
     start = time.perf_counter()
     scenario = load_scenario(args.scenario)
     rig = SimRig.from_scenario(scenario, seed=args.seed, pose_source=StaticPose(np.eye(4)))

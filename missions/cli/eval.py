@@ -62,15 +62,24 @@ def parse_resolution(text: str) -> tuple[int, int] | None:
 
 
 def options_from(args: argparse.Namespace):
-    """``EvalOptions`` from the command line (errors name the flag)."""
+    """``EvalOptions`` from the command line (errors name the flag). Weights the user named
+    must exist; only the default ``--baseline-dir`` may lack some (those rows say so)."""
+    from missions.cli.fly import check_out_dir
     from missions.evaluate.runner import EvalError, EvalOptions
+    from perception.baselines.options import LEARNED
 
     baselines = {}
     for item in args.baseline:
         name, sep, path = item.partition("=")
         if not sep or not name or not path:
             raise EvalError(f"--baseline: expected NAME=CKPT, got {item!r}")
+        if name in LEARNED and not Path(path).is_file():  # (an unknown name: the runner's)
+            raise EvalError(f"--baseline {item}: no such weights file")
         baselines[name] = Path(path)
+    if args.baseline_dir and not Path(args.baseline_dir).is_dir():
+        raise EvalError(f"--baseline-dir {args.baseline_dir}: no such directory")
+    if args.out:  # before the evaluation (minutes), not after it
+        check_out_dir(args.out)
     for flag in ("max_episodes", "max_planes", "threads"):
         v = getattr(args, flag)
         if v is not None and v < 1:
@@ -94,7 +103,7 @@ def options_from(args: argparse.Namespace):
 def run(args: argparse.Namespace) -> int:
     """``pathfinder eval``."""
     from missions.evaluate import plots, table
-    from missions.evaluate.runner import evaluate
+    from missions.evaluate.runner import EvalError, evaluate
     from perception.files import atomic_write_text
 
     doc, trajectories = evaluate(options_from(args))
@@ -102,7 +111,10 @@ def run(args: argparse.Namespace) -> int:
     md = table.markdown(doc)
     if args.out:
         out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as err:  # made meanwhile, or unwritable (checked before: rare)
+            raise EvalError(f"--out {out}: cannot create the directory: {err}") from None
         atomic_write_text(out / "results.json", text + "\n")
         atomic_write_text(out / "tables.md", md + "\n")
         plots.write_all(doc, trajectories, out)

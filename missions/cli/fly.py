@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -174,10 +175,30 @@ def build_config(args: argparse.Namespace) -> Any:
     return validate(_merge(data, flags), model, source)
 
 
+def check_out_dir(path: str | Path, option: str = "--out") -> None:
+    """Refuse an output directory that cannot be written, before any work starts: it must be
+    a writable directory, or not exist yet under a writable one (it is made later)."""
+    from missions.errors import MissionsError
+
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise MissionsError(f"{option} {p}: exists and is not a directory; give a directory "
+                            "(it is created if missing)")
+    parent = p.absolute()
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise MissionsError(f"{option} {p}: cannot be created, {parent} is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise MissionsError(f"{option} {p}: {parent} is not writable")
+
+
 def check_args(args: argparse.Namespace) -> None:
     """Refuse what cannot or must not fly, before anything starts."""
     from missions.errors import MissionsError
 
+    # an output found unwritable after the flight loses the flight (a file there, a typo)
+    check_out_dir(args.out)
     if args.camera == "realsense":
         from missions.sources.realsense import import_pyrealsense2
 
@@ -226,7 +247,9 @@ def make_recorders(out_dir: Path, config: Any, floor_plan: Any = None) -> list[A
 
 
 def fly(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
-    """Run one closed-loop flight as the flags say; returns the summary (report.json)."""
+    """Run one closed-loop flight as the flags say; returns the summary (report.json), with
+    ``recorders_failed`` where a recorder failed during the flight."""
+    check_args(args)  # first: before the imports below (seconds) and anything they start
     from flight.links import api_url
     from flight.mission import load_mission
     from flight.vehicle import connect_vehicle
@@ -237,7 +260,6 @@ def fly(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
     from missions.report import FloorPlan
     from perception.pipeline import echo_options
 
-    check_args(args)
     config = build_config(args)
     ckpt = checkpoint_path(args)
     mission = load_mission(args.mission)
@@ -311,8 +333,12 @@ def fly(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
                        "nlos_network": "absent" if ckpt is None else "loaded",
                        "url": url, "speed": args.speed if sitl else None,
                        "real": bool(args.real), "preflight": preflight}
-        return run_flight(vehicle, source, mission, estimator, config, recorder, status,
-                          run_options)
+        summary = run_flight(vehicle, source, mission, estimator, config, recorder, status,
+                             run_options)
+        if recorder.failed:  # the flight went on without them: its outputs are incomplete
+            summary["recorders_failed"] = [f"{type(r).__name__}: {err}"
+                                           for r, err in recorder.failed]
+        return summary
     finally:
         if vehicle is not None:
             vehicle.close()
@@ -347,7 +373,19 @@ def run(args: argparse.Namespace) -> int:
               f"mm/s (standing still {num('still_rmse_v_mm_s', '.0f')} mm/s), real-time factor {num('realtime_factor', '.2f')}"
               + ("" if (summary.get("run") or {}).get("nlos_network") != "absent" else
                  " (no NLOS network: no person estimate)")
-              + f"; report in {Path(args.out) / 'report.html'}")
+              + report_where(summary, Path(args.out)))
     if summary.get("interrupted"):
         return 130
+    failed = summary.get("recorders_failed")
+    if failed:
+        print(f"pathfinder fly: error: the flight landed, but its recording in {args.out} is "
+              f"incomplete: {'; '.join(failed)}", file=sys.stderr)
+        return 1
     return 0
+
+
+def report_where(summary: dict[str, Any], out: Path) -> str:
+    """The end of the result line: where the report is, if one was written."""
+    outputs = summary.get("outputs") or {}
+    name = outputs.get("html") or outputs.get("json")
+    return f"; report in {out / name}" if name else "; no report written"

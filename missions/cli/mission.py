@@ -59,6 +59,14 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="geofence altitude limit above home if the file sets none (m)")
 
 
+def _check_max_altitude(args: argparse.Namespace) -> None:
+    from flight.errors import FlightError
+
+    m = args.max_altitude
+    if m is not None and not (math.isfinite(m) and m > 0):
+        raise FlightError(f"--max-altitude must be a finite number > 0 (m), got {m}")
+
+
 def _summary(mission: Any) -> dict[str, Any]:
     import numpy as np
 
@@ -81,6 +89,7 @@ def _summary(mission: Any) -> dict[str, Any]:
 def _check(args: argparse.Namespace) -> int:
     from flight.mission import load_mission
 
+    _check_max_altitude(args)
     mission = load_mission(args.file, max_altitude_m=args.max_altitude)
     s = _summary(mission)
     if args.json:
@@ -101,12 +110,22 @@ def _fly(args: argparse.Namespace) -> int:
     from flight.mission_controller import ControllerOptions, MissionController, flight_metrics
     from flight.vehicle import connect_vehicle
 
+    _check_max_altitude(args)
+    for flag, value in (("--speed", args.speed), ("--connect-timeout", args.connect_timeout),
+                        ("--timeout", args.timeout)):
+        # A negative or NaN wait is "wait forever" to MAVSDK: refuse it rather than hang.
+        if not (math.isfinite(value) and value > 0):
+            raise FlightError(f"{flag} must be a finite number > 0, got {value}")
     mission = load_mission(args.file, max_altitude_m=args.max_altitude)
-    if not (math.isfinite(args.speed) and args.speed > 0):
-        raise FlightError(f"--speed must be a positive number, got {args.speed}")
     backend = "pymavlink" if args.signing_key else args.backend
     sitl = None
     url = args.connect
+    if args.signing_key:
+        from flight.signing import load_key
+
+        # Checked here, not only in the SITL child, so a bad key file is reported by name
+        # rather than as the child failing to start.
+        load_key(args.signing_key)
     if url is None:
         sitl = _start_builtin_sitl(args)
         url = api_url(args.instance)
@@ -157,7 +176,8 @@ def _start_builtin_sitl(args: argparse.Namespace) -> Any:
     options: dict[str, Any] = {"speed": args.speed, "instance": args.instance}
     if args.signing_key:
         options["signing_key"] = args.signing_key
-    return SitlProcess(options).start()
+    return SitlProcess(options, flags={"speed": "--speed", "instance": "--instance",
+                                       "signing_key": "--signing-key"}).start()
 
 
 class SitlProcess:
@@ -170,8 +190,10 @@ class SitlProcess:
     ``if __name__ == "__main__"`` guard; it stops when its stdin closes.
     """
 
-    def __init__(self, options: dict[str, Any]) -> None:
+    def __init__(self, options: dict[str, Any], flags: dict[str, str] | None = None) -> None:
         self.options = {k: (str(v) if k == "signing_key" else v) for k, v in options.items()}
+        #: Command-line flag of each option, to name it in an error (else the field's name).
+        self.flags = dict(flags or {})
         self._proc: Any = None
 
     def start(self, timeout: float = 60.0) -> SitlProcess:
@@ -180,10 +202,16 @@ class SitlProcess:
         import sys
         import threading
 
+        import pydantic
+
         from flight.errors import FlightError
         from flight.sitl import SitlOptions
 
-        SitlOptions(**self.options)  # validate here, where the error can be reported
+        try:
+            SitlOptions(**self.options)  # validate here, where the error can be reported
+        except pydantic.ValidationError as err:
+            raise FlightError("; ".join(
+                f"{self._name(e['loc'])}: {e['msg']}" for e in err.errors())) from None
         self._proc = subprocess.Popen(
             [sys.executable, "-c", _SITL_CHILD, json.dumps(self.options)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -194,12 +222,23 @@ class SitlProcess:
         reader.join(timeout)
         if not line or line[0].strip() != "ready":
             err = ""
+            if line and not line[0]:
+                # End of its output: the child is exiting; wait for it so its error is read
+                # rather than reported as a timeout.
+                try:
+                    self._proc.wait(timeout=10.0)
+                except subprocess.TimeoutExpired:
+                    pass
             if self._proc.poll() is not None:
                 err = (self._proc.stderr.read() or "").strip().splitlines()[-1:] or [""]
                 err = err[0]
             self.stop()
             raise FlightError(f"the built-in SITL vehicle failed to start: {err or 'timeout'}")
         return self
+
+    def _name(self, loc: tuple[Any, ...]) -> str:
+        field = ".".join(str(p) for p in loc) or "options"
+        return self.flags.get(field, f"built-in SITL option '{field}'")
 
     def stop(self) -> None:
         """Stop the vehicle process (idempotent)."""

@@ -57,17 +57,26 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def replay_options(args: argparse.Namespace) -> Any:
     """The replay options: defaults, then ``--topics``, then ``--topic``/``--start``/..."""
+    import pydantic
+
     from missions.errors import MissionsError
     from missions.recording import RecordingTopics
     from missions.sources.replay import ReplayOptions
-    from perception.config import read_mapping, validate
+    from perception.config import read_mapping
+    from perception.errors import ConfigError
 
     data: dict[str, Any] = {}
     source = "defaults"
     if args.topics:
         data = read_mapping(args.topics)
         source = args.topics
-    topics = dict(data.get("topics") or {})
+    topics = data.get("topics") or {}
+    if not isinstance(topics, dict):
+        raise ConfigError(f"{source}: field 'topics': must be a table of topic names "
+                          f"(KEY = \"/name\"), got {topics!r}")
+    topics = dict(topics)
+    # the option that set each field: its errors name the option, not the file
+    flags: dict[tuple[str, ...], str] = {}
     for item in args.topic:
         key, sep, name = item.partition("=")
         if not sep or not name:
@@ -76,13 +85,25 @@ def replay_options(args: argparse.Namespace) -> Any:
             raise MissionsError(f"--topic {key}: unknown topic key (one of "
                                 f"{', '.join(RecordingTopics.model_fields)})")
         topics[key] = name
+        flags[("topics", key)] = f"--topic {item}"
     if topics:
         data["topics"] = topics
     if args.start is not None:
         data["start_s"] = args.start
+        flags[("start_s",)] = f"--start {args.start:g}"
     if args.duration is not None:
         data["duration_s"] = args.duration
-    return validate(data, ReplayOptions, source)
+        flags[("duration_s",)] = f"--duration {args.duration:g}"
+    try:
+        return ReplayOptions.model_validate(data)
+    except pydantic.ValidationError as err:
+        lines = []
+        for e in err.errors():
+            loc = tuple(str(p) for p in e["loc"])
+            flag = flags.get(loc[:2]) or flags.get(loc[:1])
+            lines.append(f"{flag}: {e['msg']}" if flag else
+                         f"{source}: field '{'.'.join(loc) or '(top level)'}': {e['msg']}")
+        raise ConfigError("\n".join(lines)) from None
 
 
 def parse_echo(text: str) -> dict[str, Any]:
@@ -100,6 +121,20 @@ def parse_echo(text: str) -> dict[str, Any]:
     return out
 
 
+def _config_file_model() -> Any:
+    import pydantic
+
+    from perception.config import Options
+
+    class ReplayConfig(Options):
+        """A ``pathfinder replay --config`` file: one ``[pipeline]`` section
+        (``perception.pipeline.PipelineOptions``, checked once merged with the recording's)."""
+
+        pipeline: dict[str, Any] = pydantic.Field(default_factory=dict)
+
+    return ReplayConfig
+
+
 def pipeline_options(args: argparse.Namespace, recorded: dict[str, Any]) -> Any:
     """The pipeline's options: the recording's, then ``--config``, then the flags."""
     import logging
@@ -108,6 +143,7 @@ def pipeline_options(args: argparse.Namespace, recorded: dict[str, Any]) -> Any:
     from perception.errors import ConfigError
     from perception.pipeline import PipelineOptions
 
+    ReplayConfig = _config_file_model()
     data: dict[str, Any] = {}
     text = (recorded.get("options") or {}).get("pipeline")
     if isinstance(text, str):
@@ -120,7 +156,12 @@ def pipeline_options(args: argparse.Namespace, recorded: dict[str, Any]) -> Any:
             data = {}
     source = "the recording's pipeline options"
     if args.config:
-        over = read_mapping(args.config).get("pipeline", {})
+        # only [pipeline]: any other section (a typo, or one of fly's) would do nothing here
+        try:
+            over = validate(read_mapping(args.config), ReplayConfig, args.config).pipeline
+        except ConfigError as err:
+            raise ConfigError(f"{err} (a replay --config file has one section: [pipeline])"
+                              ) from None
         data = _merge(data, over)
         source = args.config
     if args.pose is not None:
@@ -159,6 +200,7 @@ def checkpoint_path(args: argparse.Namespace, recorded: dict[str, Any]) -> Path 
 def replay(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
     """Replay one file as the flags say; returns the summary (report.json)."""
     from missions.cli.fly import DEFAULT_CHECKPOINT
+    from missions.errors import MissionsError
     from missions.loop import ClosedLoop, LoopOptions, NoNetwork
     from missions.recording import McapRecorder, RecordingOptions
     from missions.recording_api import RecorderSet
@@ -166,13 +208,20 @@ def replay(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
     from missions.sources.replay import ReplayClock, ReplayPilot, ReplaySource
     from perception.pipeline import PerceptionPipeline
 
+    out_dir = Path(args.out)
+    for p in (out_dir, *out_dir.parents):
+        if p.exists():
+            if not p.is_dir():
+                # before any work: the report could not be written at the end
+                what = "exists and is" if p == out_dir else f"{p} is"
+                raise MissionsError(f"--out {out_dir}: {what} not a directory")
+            break
     options = replay_options(args)
     source = ReplaySource(args.file, options)
     try:
         recorded = source.recorded
         popts = pipeline_options(args, recorded)
         ckpt = checkpoint_path(args, recorded)
-        out_dir = Path(args.out)
         if ckpt is None:
             say = status if status is not None else sys.stderr
             say.write("pathfinder replay: warning: no NLOS checkpoint (neither --checkpoint, "

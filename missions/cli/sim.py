@@ -23,6 +23,7 @@ import argparse
 import importlib
 import json
 import logging
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -91,6 +92,8 @@ def run_render(args: argparse.Namespace) -> int:
 
     if args.frames <= 0:
         raise SimError(f"--frames must be positive, got {args.frames}")
+    if not math.isfinite(args.t0):
+        raise SimError(f"--t0 must be a finite number of seconds, got {args.t0}")
     scenario = load(args)
     rate = scenario.camera.rate_hz
     t_end = args.t0 + (args.frames - 1) / rate

@@ -55,8 +55,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.frames < 1:
         raise SimError(f"--frames must be at least 1, got {args.frames}")
-    if not args.step_s > 0:
-        raise SimError(f"--step-s must be positive, got {args.step_s}")
+    if not (math.isfinite(args.step_s) and args.step_s > 0):
+        raise SimError(f"--step-s must be a finite number > 0, got {args.step_s}")
+    if not math.isfinite(args.t0):
+        raise SimError(f"--t0 must be a finite number of seconds, got {args.t0}")
     scenario = load_scenario(args.scenario)
     times = [args.t0 + k * args.step_s for k in range(args.frames)]
     if args.t0 < 0 or times[-1] > scenario.duration + 1e-9:

@@ -43,8 +43,10 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from perception.config import read_mapping, validate
-    from perception.nlos.train import TrainOptions, train
+    from perception.nlos.train import TrainError, TrainOptions, train
 
+    if args.threads is not None and args.threads < 1:
+        raise TrainError(f"--threads must be at least 1, got {args.threads}")
     data = dict(read_mapping(args.config)) if args.config else {}
     flags = {"data": args.data, "out": args.out, "preset": args.preset, "epochs": args.epochs,
              "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,

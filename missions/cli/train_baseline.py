@@ -71,8 +71,10 @@ def run_centroid(args: argparse.Namespace) -> int:
 
 def run_train(args: argparse.Namespace) -> int:
     """``train-baseline NAME``."""
+    import pydantic
+
     from missions.errors import MissionsError
-    from perception.baselines.options import BaselineTrainOptions
+    from perception.baselines.options import BaselineNetOptions, BaselineTrainOptions
     from perception.baselines.train import train_baseline
 
     for flag in ("epochs", "batch_size", "seq_len", "max_episodes", "input_size", "width",
@@ -82,6 +84,8 @@ def run_train(args: argparse.Namespace) -> int:
             raise MissionsError(f"--{flag.replace('_', '-')} must be at least 1, got {v}")
     if not Path(args.data).is_dir():
         raise MissionsError(f"--data {args.data}: no such data set directory")
+    if args.seed is not None and args.seed < 0:
+        raise MissionsError(f"--seed must be >= 0, got {args.seed}")
     model = {k: getattr(args, k) for k in ("width", "hidden", "dropout")
              if getattr(args, k) is not None}
     if args.input_size is not None:
@@ -91,12 +95,16 @@ def run_train(args: argparse.Namespace) -> int:
                                          "weight_decay")
           if getattr(args, k) is not None}
     try:
+        # The model options too, here where the error can name the flag (--dropout).
+        BaselineNetOptions.model_validate({"name": args.baseline, **model})
         topts = BaselineTrainOptions(name=args.baseline, data=Path(args.data),
                                      out=Path(args.out), verify=not args.no_verify,
                                      progress=not args.no_progress and not args.json,
                                      model=model, **kw)
-    except ValueError as err:  # pydantic: name the option
-        raise MissionsError(f"train-baseline {args.baseline}: {err}") from None
+    except pydantic.ValidationError as err:  # one line naming each option
+        raise MissionsError(f"train-baseline {args.baseline}: " + "; ".join(
+            f"--{str(e['loc'][0]).replace('_', '-')}: {e['msg']}"
+            for e in err.errors())) from None
     result = train_baseline(topts)
     if args.json:
         print(json.dumps(result, indent=1))
@@ -116,12 +124,19 @@ def run_frames(args: argparse.Namespace) -> int:
         raise FrameDataError(f"--frame-size must be at least 8, got {args.frame_size}")
     if args.workers < 1:
         raise FrameDataError(f"--workers must be at least 1, got {args.workers}")
+    if args.episodes is not None and args.episodes < 1:
+        raise FrameDataError(f"--episodes must be at least 1, got {args.episodes}")
     like = Path(args.like)
     if not like.is_dir():
         raise FrameDataError(f"--like {like}: no such data set directory")
     opts = options_like(like, seed=args.seed, max_planes=args.max_planes,
                         episodes_per_scene=args.episodes_per_scene)
-    episodes = args.episodes or len(read_manifest(like)["episodes"])
+    episodes = args.episodes
+    if episodes is None:  # as many as --like (0 is refused above, not taken for "all")
+        episodes = len(read_manifest(like)["episodes"])
+        if episodes == 0:
+            raise FrameDataError(f"--like {like}: the data set has no episodes to render "
+                                 "again; give --episodes N")
     result = generate_with_frames(opts, episodes, args.out, (args.frame_size, args.frame_size),
                                   args.workers, not args.no_progress)
     print(json.dumps(result, indent=1))

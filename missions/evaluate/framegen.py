@@ -106,14 +106,21 @@ def _group(options: dict[str, Any], indices: list[int], size: tuple[int, int]
 
 def options_like(root: str | Path, **overrides: Any) -> Any:
     """The generator options a data set was made with, with ``overrides`` (None ignored)."""
+    import pydantic
+
+    from missions.dataset import GenerateOptions
     from missions.evaluate.rigs import generate_options
     from perception.nlos.data import read_manifest
 
     opts = generate_options(read_manifest(root).get("config") or {})
     update = {k: v for k, v in overrides.items() if v is not None}
-    from missions.dataset import GenerateOptions
-
-    return GenerateOptions.model_validate({**opts.model_dump(), **update})
+    try:
+        return GenerateOptions.model_validate({**opts.model_dump(), **update})
+    except pydantic.ValidationError as err:
+        # The --like options validated (above): an error is in an override, named by its flag.
+        raise FrameDataError("; ".join(
+            f"--{'.'.join(str(p) for p in e['loc']).replace('_', '-')}: {e['msg']}"
+            for e in err.errors())) from None
 
 
 def generate_with_frames(opts: Any, episodes: int, out: str | Path, size: tuple[int, int] = (64, 64),

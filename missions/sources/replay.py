@@ -190,6 +190,9 @@ class ReplaySource:
         self.recorded = self.reader.rec.run if isinstance(self.reader, _McapReader) else {}
         t = o.topics
         have = self.reader.topics()
+        if not have:
+            raise MissionsError(f"{self.path}: the file holds no messages (an empty recording, "
+                                "or one truncated before its first message)")
         self._resolved = {name: self._resolve(getattr(t, name), have) for name in (
             "stereo_left", "stereo_right", "color", "depth", "plane_ids")}
         for name in ("stereo_left_info", "stereo_right_info", "color_info", "imu",
@@ -202,6 +205,14 @@ class ReplaySource:
                 f"{self.path}: no stereo pair on {t.stereo_left}[/compressed] and "
                 f"{t.stereo_right}[/compressed]; topics in the file: {', '.join(sorted(have))}"
                 " (set the topic names with --topics FILE or --topic KEY=NAME)")
+        # a default topic may be absent (a bag without IMU, a run without truth), but one the
+        # user named is meant to be read: missing, it is a typo, not an absence
+        missing = [f"{name}={getattr(t, name)}" for name in sorted(t.model_fields_set)
+                   if self._resolved.get(name, "") is None]
+        if missing:
+            raise MissionsError(
+                f"{self.path}: topic {', '.join(missing)} (set with --topics or --topic) is "
+                f"not in the file; topics in the file: {', '.join(sorted(have))}")
         self._origin_ns = 0
         self._times, self._indices = self._index()
         if not self._times:

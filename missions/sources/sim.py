@@ -57,7 +57,7 @@ import math
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import pydantic
@@ -81,15 +81,20 @@ F64 = NDArray[np.float64]
 log = logging.getLogger(__name__)
 
 
+#: One image side (pixels), within the renderer's limits (sim.render's camera options): the
+#: overrides below reach the cameras by ``model_copy``, which does not validate again.
+_Side = Annotated[int, pydantic.Field(gt=0, le=8192)]
+
+
 class SimSourceOptions(Options):
     """How the simulated source renders."""
 
     #: Cameras mounted this far above the body origin (m, body z): see the module docstring.
     camera_height_m: float = pydantic.Field(0.1, ge=0.0, le=1.0)
     #: Override the scenario's stereo resolution (width, height), e.g. (320, 240) to keep up.
-    stereo_size: tuple[int, int] | None = None
+    stereo_size: tuple[_Side, _Side] | None = None
     #: Override the scenario's colour resolution (width, height).
-    color_size: tuple[int, int] | None = None
+    color_size: tuple[_Side, _Side] | None = None
     #: Telemetry samples kept for interpolation (at 30 Hz: over two minutes).
     max_pose_samples: int = pydantic.Field(4096, ge=16)
     #: Render two frames before the run (compiles the kernels, warms the transport), so the

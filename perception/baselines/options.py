@@ -59,7 +59,7 @@ class BaselineTrainOptions(Options):
     #: Weight of PAC-Net's velocity loss (MSE of consecutive position differences).
     alpha_v: float = pydantic.Field(1.0, ge=0)
     val_fraction: float = pydantic.Field(0.15, ge=0, lt=1)
-    seed: int = 0
+    seed: int = pydantic.Field(0, ge=0)
     #: Use only the first N episodes of the data set (None: all).
     max_episodes: int | None = pydantic.Field(None, ge=1)
     threads: int | None = pydantic.Field(None, ge=1)

@@ -287,6 +287,8 @@ def read_manifest(root: str | Path) -> dict[str, Any]:
         raise DatasetError(f"{Path(root)}: not an NLOS data set (no {MANIFEST})")
     try:
         manifest = json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise DatasetError(f"{path}: unreadable manifest (not a UTF-8 text file)") from None
     except (OSError, json.JSONDecodeError) as err:
         raise DatasetError(f"{path}: unreadable manifest ({err})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != DATASET_FORMAT:

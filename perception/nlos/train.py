@@ -24,6 +24,7 @@ import json
 import logging
 import math
 import os
+import re
 import time
 from dataclasses import dataclass
 from functools import partial
@@ -73,9 +74,9 @@ class TrainOptions(Options):
     weight_decay: float = pydantic.Field(0.05, ge=0)
     warmup_steps: int = pydantic.Field(100, ge=0)
     grad_clip: float = pydantic.Field(1.0, gt=0)
-    seed: int = 0
+    seed: int = pydantic.Field(0, ge=0, le=2**63 - 1)
     val_fraction: float = pydantic.Field(0.1, ge=0, lt=1)
-    device: str = "auto"
+    device: str = pydantic.Field("auto", description="auto, cpu, cuda or cuda:N")
     workers: int = pydantic.Field(0, ge=0)
     checkpoint_every: int = pydantic.Field(500, ge=1, description="optimisation steps")
     log_every: int = pydantic.Field(20, ge=1)
@@ -87,6 +88,14 @@ class TrainOptions(Options):
     progress: bool = True
     #: Overrides of the preset's NlosOptions (nested mapping, e.g. {"loss": {"kind": "nll"}}).
     model: dict[str, Any] = pydantic.Field(default_factory=dict)
+
+    @pydantic.field_validator("device")
+    @classmethod
+    def _known_device(cls, v: str) -> str:
+        # Checked here: torch's own error for an unknown device is a bare RuntimeError.
+        if not re.fullmatch(r"auto|cpu|cuda(:\d+)?", v):
+            raise ValueError(f"device must be one of auto, cpu, cuda or cuda:N, got {v!r}")
+        return v
 
 
 @dataclass
@@ -276,12 +285,12 @@ def _train(topts: TrainOptions, d: Dist) -> dict[str, Any]:
     # Every rank checks (same file system, same verdict), so none waits for a failed one.
     if topts.resume and not state_path.is_file():
         raise TrainError(f"{run}: nothing to resume (no trainer.pt)")
+    if run.exists() and not run.is_dir():
+        raise TrainError(f"--out {run}: exists and is not a directory")
     if not topts.resume and run.exists() and any(run.iterdir()):
         raise TrainError(f"{run}: already holds a run; pass --resume or choose another --out")
     if d.world > 1:
         dist.barrier()
-    if d.main:
-        run.mkdir(parents=True, exist_ok=True)
 
     torch.manual_seed(topts.seed)
     manifest = read_manifest(topts.data)
@@ -298,6 +307,10 @@ def _train(topts: TrainOptions, d: Dist) -> dict[str, Any]:
     if len(train_ds) == 0:
         raise TrainError(f"{topts.data}: no training step has a plane of at least "
                          f"{opts.net.patch}x{opts.net.patch} px")
+    # Created only once the data set has been read, so a data error leaves no empty run
+    # directory behind; after the barrier above, so no rank finds it before its own check.
+    if d.main:
+        run.mkdir(parents=True, exist_ok=True)
 
     net = NlosPatchNet(opts.net)
     norm = normalisation_from(train_ds, opts.net.target == "center_offset")

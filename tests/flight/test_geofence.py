@@ -83,6 +83,8 @@ def test_rebased_fence_is_the_same_ground_area():
      "polygons[0].polygon[1][1]: expected a number"),
     ({"circles": [{"circle": {"center": [47.39, 8.54]}}]}, "circles[0].circle.radius: missing"),
     ({"circles": [{"circle": {"center": [47.39, 8.54], "radius": -1}}]}, "positive radius"),
+    ("none", "expected an object"),
+    ({"polygons": {"a": 1}}, "polygons: expected a list"),
 ])
 def test_plan_section_errors_name_the_entry(section, needle):
     with pytest.raises((KeyError, TypeError, ValueError)) as err:

@@ -236,6 +236,9 @@ def mutate(doc: dict, path: list, value=None, delete=False) -> dict:
     (lambda d: mutate(d, ["fileType"], "Mission"), "fileType: expected 'Plan'"),
     (lambda d: mutate(d, ["geoFence", "polygons", 0, "polygon"], delete=True),
      "geoFence.polygons[0].polygon: missing field"),
+    (lambda d: mutate(d, ["geoFence"], "none"), "geoFence: expected an object"),
+    (lambda d: mutate(d, ["geoFence", "polygons"], 5), "geoFence.polygons: expected a list"),
+    (lambda d: mutate(d, ["geoFence", "circles"], "x"), "geoFence.circles: expected a list"),
 ])
 def test_plan_validation_errors_name_file_item_and_field(tmp_path, change, needle):
     path = write_json(tmp_path, change(plan_doc()))
@@ -270,6 +273,20 @@ def test_bad_json_and_unknown_suffix_and_missing_file(tmp_path):
         load_mission(tmp_path / "nope.plan")
 
 
+@pytest.mark.parametrize("name", ["m.plan", "m.toml", "m.yaml"])
+def test_binary_or_unreadable_file_names_the_file(tmp_path, name):
+    p = tmp_path / name
+    p.write_bytes(b"\xff\xfe\x00\x81binary")
+    with pytest.raises(MissionFileError, match=f"{name}: not a UTF-8 text file"):
+        load_mission(p)
+
+
+def test_plan_with_a_bad_caller_altitude_limit_names_it(tmp_path):
+    path = write_json(tmp_path, mutate(plan_doc(), ["geoFence"], delete=True))
+    with pytest.raises(MissionFileError, match="max altitude must be positive and finite"):
+        load_mission(path, max_altitude_m=-5.0)
+
+
 @pytest.mark.parametrize("snippet,needle", [
     ('[[items]]\ntype = "flip"\n', "items[0].type: unknown item type 'flip'"),
     ('[[items]]\ntype = "waypoint"\n', "items[0].position: Field required"),
@@ -290,6 +307,7 @@ def test_bad_json_and_unknown_suffix_and_missing_file(tmp_path):
      "geofence: a polygon needs at least 3"),
     ('speed = 3\n[[items]]\ntype = "rtl"\n', "speed: Extra inputs are not permitted"),
     ('name = "x"\n', "items: Field required"),
+    ('[[items]]\ntype = [1, 2]\n', "items[0].type: expected a string naming the item type"),
 ])
 def test_own_format_validation_errors(tmp_path, snippet, needle):
     p = tmp_path / "m.toml"

@@ -46,6 +46,47 @@ def test_max_altitude_option_applies_to_files_without_one(tmp_path, capsys):
     assert "above the geofence maximum 2 m" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("value", ["-5", "0", "nan", "inf"])
+def test_check_bad_max_altitude_exits_2(capsys, value):
+    assert main(["mission", "check", str(DEFAULT_PLAN), "--max-altitude", value]) == 2
+    err = capsys.readouterr().err
+    assert "--max-altitude must be a finite number > 0" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("args,needle", [
+    # A negative or NaN wait would make MAVSDK wait forever; refused before connecting.
+    (["--connect", "udpin://127.0.0.1:14999", "--connect-timeout", "-1"],
+     "--connect-timeout must be a finite number > 0, got -1"),
+    (["--connect", "udpin://127.0.0.1:14999", "--connect-timeout", "nan"],
+     "--connect-timeout must be a finite number > 0, got nan"),
+    (["--connect", "udpin://127.0.0.1:14999", "--timeout", "0"],
+     "--timeout must be a finite number > 0"),
+    (["--max-altitude", "nan"], "--max-altitude must be a finite number > 0"),
+    # Validated before the SITL child starts: one line naming the flag, no pydantic dump.
+    (["--instance", "-1"], "--instance: Input should be greater than or equal to 0"),
+    (["--speed", "5000"], "--speed: Input should be less than or equal to 1000"),
+    # Checked in this process, so never reported as the SITL child's start-up timeout.
+    (["--signing-key", "/nonexistent/nokey"], "/nonexistent/nokey: no such signing key file"),
+])
+def test_fly_bad_options_exit_2_before_anything_starts(capsys, args, needle):
+    rc = main(["mission", "fly", str(DEFAULT_PLAN), *args])
+    err = capsys.readouterr().err
+    assert rc == 2 and needle in err and "Traceback" not in err, err
+    assert len(err.strip().splitlines()) == 1 and "https://" not in err
+
+
+def test_sitl_child_that_exits_reports_its_error_not_a_timeout(monkeypatch):
+    from flight.errors import FlightError
+    from missions.cli import mission
+
+    # A child that prints nothing and fails: the parent must wait for its exit status.
+    monkeypatch.setattr(mission, "_SITL_CHILD",
+                        "import sys, time\nsys.stdout.close()\ntime.sleep(0.5)\n"
+                        "sys.exit('boom: the key is bad')")
+    with pytest.raises(FlightError, match="failed to start: boom: the key is bad"):
+        mission.SitlProcess({"speed": 1.0, "instance": 0}).start(timeout=20.0)
+
+
 @pytest.mark.parametrize("args, expected", [
     (["mission", "--help"], ["check", "fly"]),
     (["mission", "fly", "--help"], ["--connect", "--speed", "--instance", "--signing-key",
@@ -72,7 +113,7 @@ def test_fly_default_plan_on_the_builtin_sitl(capsys, instance):
 
 @pytest.mark.parametrize("args,needle", [
     (["--connect", "http://nowhere:1"], "unknown scheme 'http'"),
-    (["--speed", "-3"], "--speed must be a positive number"),
+    (["--speed", "-3"], "--speed must be a finite number > 0"),
     (["--connect", "udpin://127.0.0.1:{port}", "--connect-timeout", "0.5"],
      "no autopilot heartbeat"),
 ])

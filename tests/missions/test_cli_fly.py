@@ -106,6 +106,49 @@ def test_realsense_without_its_sdk_is_refused_before_anything_starts(capsys):
     assert time.monotonic() - t0 < 5.0  # no vehicle was started to find out
 
 
+def test_an_output_that_is_a_file_is_refused_before_anything_starts(capsys, tmp_path,
+                                                                    monkeypatch):
+    import missions.loop
+
+    def started(*args, **kwargs):
+        raise AssertionError("started before --out was checked")
+
+    monkeypatch.setattr(missions.loop.BuiltinSitl, "start", started)
+    monkeypatch.setattr(fly_cli, "build_config", started)
+    afile = tmp_path / "afile"
+    afile.write_text("not a directory\n")
+    for out, why in ((afile, "exists and is not a directory"),
+                     (afile / "sub", f"cannot be created, {afile} is not a directory")):
+        assert main(["fly", "--out", str(out), "--speed", "4", "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert f"--out {out}: {why}" in err and "Traceback" not in err
+    assert afile.read_text() == "not a directory\n"
+
+
+def test_a_bad_sitl_option_is_one_line_naming_it(capsys, tmp_path):
+    assert main(["fly", "--instance", "-1", "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == ("pathfinder: error: built-in SITL: --instance: Input should be "
+                       "greater than or equal to 0")
+    assert not any("Traceback" in line or "pydantic" in line for line in err)
+
+
+def test_a_flight_whose_recorder_failed_does_not_exit_0(capsys, tmp_path, monkeypatch):
+    # (what fly() returns when a recorder failed in the air: the flight landed, the
+    # RecorderSet dropped the recorder, and fly() lists it)
+    summary = {"planner": "fixed", "duration_s": 12.0, "run": {"nlos_network": "loaded"},
+               "recorders_failed": ["McapRecorder: [Errno 28] No space left on device"]}
+    monkeypatch.setattr(fly_cli, "fly", lambda args, status=None: dict(summary))
+    assert main(["fly", "--out", str(tmp_path), "--quiet"]) == 1
+    captured = capsys.readouterr()
+    assert f"its recording in {tmp_path} is incomplete: McapRecorder: [Errno 28]" in \
+        captured.err
+    assert "no report written" in captured.out and "report.html" not in captured.out
+    assert main(["fly", "--out", str(tmp_path), "--json"]) == 1
+    assert json.loads(capsys.readouterr().out)["recorders_failed"] == summary[
+        "recorders_failed"]
+
+
 def test_a_real_vehicle_failing_preflight_checks_is_not_flown(capsys, files):
     no_fence = files["dir"] / "no_fence.toml"
     no_fence.write_text(NO_FENCE)

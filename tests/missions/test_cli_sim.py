@@ -121,6 +121,7 @@ def test_export_writes_the_path_tracer_scene(scenario, tmp_path):
     (["sim", "render", "--frames", "30"], "duration"),
     (["sim", "render", "--frames", "0"], "--frames"),
     (["sim", "export", "--time", "5"], "--time"),
+    (["sim", "render", "--frames", "1", "--t0", "nan"], "--t0 must be a finite number"),
 ])
 def test_user_errors_exit_2_and_write_nothing(scenario, tmp_path, capsys, argv, message):
     out = tmp_path / "never"
@@ -128,6 +129,33 @@ def test_user_errors_exit_2_and_write_nothing(scenario, tmp_path, capsys, argv, 
     assert main(argv) == 2
     assert message in capsys.readouterr().err
     assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["sim", "crb", "--t0", "nan", "--frames", "1"], "--t0 must be a finite number"),
+    (["sim", "crb", "--step-s", "nan", "--frames", "2"], "--step-s must be a finite number"),
+    (["demo", "--camera", "0", "2", "1.5", "nan"], "--camera X Y Z YAW_DEG must be finite"),
+    (["demo", "--distance", "nan"], "--distance must be a finite number"),
+])
+def test_nan_arguments_exit_2_naming_the_option(scenario, tmp_path, capsys, argv, message):
+    out = tmp_path / "never"
+    if argv[0] == "demo":
+        argv = [*argv, "--out", str(out)]
+    assert main([*argv, "--scenario", str(scenario)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("argv", [
+    ["sim", "render", "--frames", "1"], ["demo"], ["bench", "sim", "--frames", "1"]])
+def test_a_binary_scenario_file_is_named(tmp_path, capsys, argv):
+    bad = tmp_path / "bin.toml"
+    bad.write_bytes(b"\xff\xfe\x00\x81 binary")
+    out = [] if argv[0] == "bench" else ["--out", str(tmp_path / "o")]
+    assert main([*argv, "--scenario", str(bad), *out]) == 2
+    assert f"{bad}: not a UTF-8 text file" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
 
 
 def test_bad_scenario_field_names_file_and_field(tmp_path, capsys):

@@ -257,12 +257,25 @@ def ray_head(monkeypatch):
 def test_ray_head_on_loopback_generates_the_serial_data_set(serial, options, ray_head,
                                                             tmp_path):
     import ray
+    from ray._private import services
 
     out = tmp_path / "ray"
     summary = generate(options, EPISODES, out, ray_address=ray_head, progress=False)
     assert summary["backend"] == "ray" and summary["generated"] == EPISODES
     assert not ray.is_initialized()  # the driver let go of the cluster
     assert checksums(out) == checksums(serial)
+    # Ray kept 127.0.0.1 (it swaps loopback for the machine's network address otherwise)
+    assert services.resolve_ip_for_localhost("127.0.0.1") == "127.0.0.1"
+
+
+@pytest.mark.parametrize("address, loopback", [
+    ("127.0.0.1:6379", True), ("localhost:6379", True), ("ray://127.0.0.1:10001", True),
+    ("[::1]:6379", True), ("10.0.0.5:6379", False), ("head.example:6379", False),
+])
+def test_a_ray_address_on_this_machines_loopback_is_recognised(address, loopback):
+    from missions.dataset import _is_loopback
+
+    assert _is_loopback(address) is loopback
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -389,3 +402,61 @@ def test_pool_workers_die_with_a_killed_generator(config, tmp_path):
     for k in left:
         os.kill(k, signal.SIGKILL)
     assert not left, f"pool processes outlived the generator: {left}"
+
+
+def test_a_ray_cluster_that_is_not_there_leaves_no_data_set(config, tmp_path, capsys):
+    import ray
+
+    new, empty = tmp_path / "new", tmp_path / "empty"
+    empty.mkdir()
+    for out in (new, empty):
+        code = main(["dataset", "generate", "--out", str(out), "--episodes", "1", "--ray",
+                     "garbage", "--config", str(config), "--no-progress"])
+        assert code == 2
+        assert "cannot connect to the Ray cluster at garbage" in capsys.readouterr().err
+    assert not new.exists() and list(empty.iterdir()) == []  # no manifest of 0 episodes
+    assert not ray.is_initialized()
+
+
+def test_an_output_that_is_no_data_set_directory_is_refused(config, tmp_path, capsys):
+    afile, other = tmp_path / "afile", tmp_path / "other"
+    afile.write_text("x\n")
+    other.mkdir()
+    (other / "notes.txt").write_text("mine\n")
+    for out, why in ((afile, "exists and is not a directory"),
+                     (afile / "sub", f"cannot be created, {afile} is not a directory"),
+                     (other, "is not empty and holds no data set (no manifest.json)")):
+        code = main(["dataset", "generate", "--out", str(out), "--episodes", "1",
+                     "--config", str(config), "--no-progress"])
+        assert code == 2
+        err = capsys.readouterr().err
+        assert f"--out {out}: {why}" in err and "Traceback" not in err
+    assert afile.read_text() == "x\n" and [p.name for p in other.iterdir()] == ["notes.txt"]
+
+
+def test_info_names_a_missing_damaged_or_foreign_episode_file(serial, tmp_path, capsys):
+    assert main(["dataset", "info", str(serial)]) == 0
+    assert json.loads(capsys.readouterr().out)["episodes"] == EPISODES
+    victim = Path("episodes") / "ep-000001.h5"
+    damage = {"missing": lambda p: p.unlink(),
+              "truncated": lambda p: p.write_bytes(p.read_bytes()[:1000]),
+              "text": lambda p: p.write_text("not HDF5\n")}
+    for name, spoil in damage.items():
+        out = tmp_path / name
+        shutil.copytree(serial, out)
+        spoil(out / victim)
+        assert main(["dataset", "info", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert str(out / victim) in err and "Traceback" not in err
+        assert ("listed in the manifest but missing" if name == "missing" else
+                "checksum mismatch") in err
+        # without the checksums, reading the file fails: named too
+        assert main(["dataset", "info", "--no-verify", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert f"{out / victim}: not a readable episode file" in err and "Traceback" not in err
+    # a complete HDF5 file that is not the one the manifest lists
+    out = tmp_path / "swapped"
+    shutil.copytree(serial, out)
+    shutil.copy(out / "episodes" / "ep-000000.h5", out / victim)
+    assert main(["dataset", "info", str(out)]) == 2
+    assert f"{out / victim}: checksum mismatch" in capsys.readouterr().err

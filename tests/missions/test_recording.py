@@ -29,7 +29,7 @@ from missions.recording import (
     ros_type_name,
     schema_text,
 )
-from missions.recording_api import RunInfo
+from missions.recording_api import RecorderSet, RunInfo
 from missions.sources.base import SourceInfo, SourceStep, SourceTruth
 from perception.camera import PinholeCamera, StereoRig
 from perception.config import load_config
@@ -371,12 +371,53 @@ def test_a_writer_failure_is_reported_and_leaves_a_complete_file(tmp_path):
     assert r.complete and r.topics()["/pathfinder/vio/pose"][1] == 1
 
 
+class Calls:
+    """A recorder that logs its calls and can fail in one of them."""
+
+    def __init__(self, log: list[str], name: str, fail_in: str | None = None) -> None:
+        self.log, self.name, self.fail_in = log, name, fail_in
+
+    def __getattr__(self, call: str):
+        def f(*args):
+            self.log.append(f"{self.name}.{call}")
+            if call == self.fail_in:
+                raise OSError(28, "No space left on device")
+        return f
+
+
+def test_a_recorder_that_cannot_start_stops_the_run_and_closes_the_started_ones(tmp_path):
+    calls: list[str] = []
+    rs = RecorderSet([Calls(calls, "a"), Calls(calls, "b", "start"), Calls(calls, "c")])
+    with pytest.raises(MissionsError, match="the recorder Calls cannot start, so the run "
+                                            "does not begin: .*No space left"):
+        rs.start(None)
+    assert calls == ["a.start", "b.start", "a.close"] and not rs.recorders
+    # the flight recording into a file: the OSError names the path
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    rs = RecorderSet([McapRecorder(afile)])
+    with pytest.raises(MissionsError, match=f"cannot start.*{afile}"):
+        rs.start(RunInfo(rig(), SourceInfo("sim", RATE, True), 0.0))
+
+
+def test_a_recorder_failing_in_flight_is_dropped_and_listed():
+    calls: list[str] = []
+    rs = RecorderSet([Calls(calls, "a", "event"), Calls(calls, "b")])
+    rs.start(None)
+    rs.event(1.0, "armed")
+    rs.event(2.0, "landing")
+    rs.close({})
+    assert calls == ["a.start", "b.start", "a.event", "b.event", "b.event", "b.close"]
+    assert [(type(r).__name__, str(e)) for r, e in rs.failed] == [
+        ("Calls", "[Errno 28] No space left on device")]
+
+
 KILLED = textwrap.dedent("""
     import sys, time
     sys.path.insert(0, {tests!r})
     from test_recording import synthetic_run, rig, RATE
     from missions.recording import McapRecorder, RecordingOptions
-    from missions.recording_api import RunInfo
+    from missions.recording_api import RecorderSet, RunInfo
     from missions.sources.base import SourceInfo
     steps, poses, states, results = synthetic_run(400)
     rec = McapRecorder({out!r}, RecordingOptions(flush_period_s=0.1))
@@ -429,3 +470,56 @@ def test_options_errors_name_the_file_and_field(tmp_path):
     assert "rec.toml: field 'topics.imu'" in str(err.value)
     with pytest.raises(MissionsError, match="no such recording"):
         RecordingReader(tmp_path / "missing.mcap")
+
+
+def test_a_corrupted_recording_is_an_error_not_a_truncation(tmp_path):
+    from mcap.reader import make_reader
+
+    # uncompressed chunks: a flipped bit in an image reads back silently without the CRCs
+    rec = record(tmp_path, RecordingOptions(compression="none", chunk_size=4096))[0]
+    data = bytearray(rec.path.read_bytes())
+    with open(rec.path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    chunk = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)[2]
+    at = data.index(b"IDAT", chunk.chunk_start_offset) + 20
+    assert at < chunk.chunk_start_offset + chunk.chunk_length
+    data[at] ^= 0x01
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(data)
+    with open(bad, "rb") as f:  # what the reader used to do: every message, no complaint
+        assert sum(1 for _ in make_reader(f).iter_messages()) > 0
+    with pytest.raises(MissionsError, match=r"bad.mcap: corrupt recording, not a truncated "
+                                            r"one \(crc validation failed in Chunk"):
+        RecordingReader(bad)
+    # the same damage in a killed run's .part: not taken for its end
+    part = tmp_path / "bad.mcap.part"
+    part.write_bytes(data[:len(data) * 3 // 4])
+    with pytest.raises(MissionsError, match="bad.mcap.part: corrupt recording"):
+        RecordingReader(part)
+    with pytest.raises(MissionsError, match="bad.mcap.part: corrupt recording"):
+        recover_recording(part)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.mcap", "bad.mcap.part",
+                                                          "flight.mcap"]  # nothing written
+    # ... while the undamaged part reads and recovers up to where it ends
+    part.write_bytes(rec.path.read_bytes()[:len(data) * 3 // 4])
+    assert not RecordingReader(part).complete
+    assert RecordingReader(recover_recording(part)).complete
+    # a damaged summary (channels, chunk index) is caught by its CRC too
+    data = bytearray(rec.path.read_bytes())
+    footer = len(data) - 8 - 29
+    summary_start = int.from_bytes(data[footer + 9:footer + 17], "little")
+    data[summary_start + 12] ^= 0x01
+    bad.write_bytes(data)
+    with pytest.raises(MissionsError, match="bad.mcap: corrupt recording.*in the summary"):
+        RecordingReader(bad)
+
+
+@pytest.mark.parametrize("content", [b"", b"12345678", b"topics = 'not a recording'\n"],
+                         ids=["empty", "8 bytes", "text"])
+def test_a_file_that_is_not_mcap_says_so(tmp_path, content):
+    path = tmp_path / "flight.mcap"
+    path.write_bytes(content)
+    with pytest.raises(MissionsError, match="flight.mcap: not an MCAP recording"):
+        RecordingReader(path)
+    with pytest.raises(MissionsError, match="flight.mcap: not an MCAP recording"):
+        recover_recording(path)

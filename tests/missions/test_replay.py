@@ -345,3 +345,60 @@ def test_replay_refuses_what_it_cannot_read(live, tmp_path, capsys):
     assert main(["replay", str(live[0]), "--checkpoint", str(tmp_path / "no.safetensors"),
                  "--out", str(tmp_path / "o")]) == 2
     assert "no.safetensors: no such file" in capsys.readouterr().err
+
+
+def test_replay_refuses_a_corrupted_file_or_one_that_is_not_mcap(live, tmp_path, capsys):
+    out = tmp_path / "out"
+    data = bytearray(live[0].read_bytes())
+    data[300_000:320_000] = bytes(b ^ 0xFF for b in data[300_000:320_000])
+    bad = tmp_path / "corrupt.mcap"
+    bad.write_bytes(data)
+    assert main(["replay", str(bad), "--quiet", "--out", str(out)]) == 2
+    assert "corrupt.mcap: corrupt recording, not a truncated one" in capsys.readouterr().err
+    for name, content in (("text.mcap", b"hello\n"), ("empty.mcap", b""),
+                          ("eight.mcap", b"12345678")):
+        (tmp_path / name).write_bytes(content)
+        assert main(["replay", str(tmp_path / name), "--out", str(out)]) == 2
+        assert f"{name}: not an MCAP recording" in capsys.readouterr().err
+    (tmp_path / "magic.mcap").write_bytes(b"\x89MCAP0\r\n")  # the start of a file, no more
+    assert main(["replay", str(tmp_path / "magic.mcap"), "--out", str(out)]) == 2
+    assert "magic.mcap: the file holds no messages" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_replay_options_errors_name_the_file_or_the_option(live, tmp_path, capsys):
+    out = tmp_path / "out"
+    rec = str(live[0])
+    cases = [(["--topics"], "topics.toml", 'topics = "x"\n',
+              "topics.toml: field 'topics': must be a table of topic names"),
+             (["--config"], "p.toml", "pipeline = 5\n",
+              "p.toml: field 'pipeline': Input should be a valid dictionary"),
+             (["--config"], "typo.toml", '[pipelin]\npose_source = "truth"\n',
+              "typo.toml: field 'pipelin': Extra inputs are not permitted"),
+             (["--config"], "fly.toml",
+              '[pipeline]\npose_source = "truth"\n[source]\nrender_process = false\n',
+              "fly.toml: field 'source': Extra inputs")]
+    for flag, name, text, want in cases:
+        (tmp_path / name).write_text(text)
+        assert main(["replay", rec, *flag, str(tmp_path / name), "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert want in err, err
+    assert main(["replay", rec, "--start", "-5", "--out", str(out)]) == 2
+    assert "--start -5: Input should be greater than or equal to 0" in capsys.readouterr().err
+    assert main(["replay", rec, "--topic", "imu=camera", "--out", str(out)]) == 2
+    assert "--topic imu=camera: Value error, a topic name starts with '/'" in \
+        capsys.readouterr().err
+    # a topic named by the user must be there (the defaults may be absent)
+    assert main(["replay", rec, "--topic", "imu=/nonexistent", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "flight.mcap: topic imu=/nonexistent (set with --topics or --topic) is not in the " \
+        "file; topics in the file: /camera/aligned_depth_to_color/image_raw," in err
+    assert not out.exists()
+    # --out a file: refused before any work (not a traceback once the replay is done)
+    afile = tmp_path / "afile"
+    afile.write_text("keep")
+    for where in (afile, afile / "sub"):
+        assert main(["replay", rec, "--quiet", "--out", str(where)]) == 2
+        err = capsys.readouterr().err
+        assert f"--out {where}: " in err and "not a directory" in err
+    assert afile.read_text() == "keep"

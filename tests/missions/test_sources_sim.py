@@ -7,6 +7,7 @@ import math
 import threading
 
 import numpy as np
+import pydantic
 import pytest
 
 from flight.links import api_url
@@ -193,3 +194,18 @@ def test_a_prefetched_step_is_the_step_a_read_renders(flying):
     assert source.last_prefetched and 0.0 < source.last_render_s < 5.0
     source.read(ahead + 2, full=False)
     assert not source.last_prefetched and 0.0 < source.last_render_s < 5.0
+
+
+@pytest.mark.parametrize("size", [(-320, 240), (320, 0), (10_000, 240)])
+def test_image_size_overrides_are_checked_when_the_config_loads(tmp_path, capsys, size):
+    from missions.cli.main import main
+
+    # Rejected with the configuration, before the flight's SITL vehicle starts.
+    cfg = tmp_path / "fly.toml"
+    cfg.write_text(f"[source]\nstereo_size = [{size[0]}, {size[1]}]\n")
+    assert main(["fly", "--config", str(cfg), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert f"{cfg}: field 'source.stereo_size." in err and "Traceback" not in err
+    assert not (tmp_path / "run").exists()
+    with pytest.raises(pydantic.ValidationError):
+        SimSourceOptions(color_size=size)

@@ -43,3 +43,11 @@ def test_missing_file_and_syntax_error(tmp_path):
     f.write_text("name = \n")
     with pytest.raises(ConfigError, match="broken.toml: cannot parse"):
         load_config(f, Rig)
+
+
+@pytest.mark.parametrize("name", ["bin.toml", "bin.yaml"])
+def test_binary_file_is_named_not_a_traceback(tmp_path, name):
+    f = tmp_path / name
+    f.write_bytes(b"\xff\xfe\x00\x81 binary")
+    with pytest.raises(ConfigError, match=f"{name}: not a UTF-8 text file"):
+        load_config(f, Rig)

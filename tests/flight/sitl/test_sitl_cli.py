@@ -52,7 +52,8 @@ def test_runs_heartbeats_and_exits_cleanly_on_signal(sig):
 
 def test_bad_options_are_one_line_errors(capsys):
     instance = free_instance()
-    for args, needle in ((("--speed", "-2"), "speed"), (("--home", "91,0,0"), "home"),
+    for args, needle in ((("--speed", "-2"), "speed"), (("--speed", "nan"), "finite number"),
+                         (("--home", "91,0,0"), "home"),
                          (("--param", "NOPE=1"), "unknown parameter"),
                          (("--param", "MPC_XY_CRUISE"), "NAME=NUMBER")):
         code, err = run(capsys, "--instance", str(instance), *args)

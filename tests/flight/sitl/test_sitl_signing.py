@@ -45,6 +45,18 @@ def test_create_key_is_private_and_loads(tmp_path):
         signing.create_key(path)
 
 
+def test_a_key_in_a_missing_directory_is_refused_naming_it(tmp_path, capsys):
+    from missions.cli.main import main
+
+    path = tmp_path / "nodir" / "vehicle.key"
+    with pytest.raises(signing.SigningKeyError, match="directory .*nodir does not exist"):
+        signing.create_key(path)
+    assert main(["sitl", "--create-signing-key", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"{path}: the directory {path.parent} does not exist" in err
+    assert "Traceback" not in err and not path.parent.exists()
+
+
 def test_world_readable_key_is_refused_with_the_fix(tmp_path):
     path = tmp_path / "open.key"
     signing.create_key(path)

@@ -105,3 +105,21 @@ def test_cli_errors_exit_2_with_a_message(trained, tmp_path, capsys):
     assert main(["eval", "--data", str(trained["train"]), "--checkpoint", str(tmp_path / "x"),
                  "--max-planes", "0"]) == 2
     assert "--max-planes must be at least 1" in capsys.readouterr().err
+
+
+def test_paths_the_user_gave_must_exist(trained, tmp_path, capsys):
+    base = ["eval", "--data", str(trained["held"]), "--checkpoint", str(trained["ckpt"]),
+            "--no-progress"]
+    missing = tmp_path / "nonexist.safetensors"
+    assert main([*base, "--baseline", f"he2022={missing}"]) == 2
+    assert f"--baseline he2022={missing}: no such weights file" in capsys.readouterr().err
+    assert main([*base, "--baseline-dir", str(tmp_path / "nodir")]) == 2
+    assert f"--baseline-dir {tmp_path / 'nodir'}: no such directory" in capsys.readouterr().err
+    afile = tmp_path / "afile"
+    afile.write_text("x\n")
+    for out, why in ((afile, "exists and is not a directory"),
+                     (afile / "sub", f"cannot be created, {afile} is not a directory")):
+        assert main([*base, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert f"--out {out}: {why}" in err and "Traceback" not in err
+    assert afile.read_text() == "x\n"

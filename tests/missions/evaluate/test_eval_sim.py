@@ -34,6 +34,34 @@ def tiny(tmp_path_factory):
     return {"dir": d, "opts": opts, "data": d / "data"}
 
 
+@pytest.mark.parametrize("flags, needle", [
+    (["--episodes", "0"], "--episodes must be at least 1, got 0"),
+    (["--max-planes", "0"], "--max-planes: Input should be greater than or equal to 1"),
+    (["--seed", "-1"], "--seed: Input should be greater than or equal to 0"),
+    (["--episodes-per-scene", "0"], "--episodes-per-scene: Input should be greater than"),
+])
+def test_frames_command_bad_options_exit_2_and_write_nothing(tiny, tmp_path, capsys, flags,
+                                                             needle):
+    out = tmp_path / "frames"
+    assert main(["train-baseline", "frames", "--like", str(tiny["data"]), "--out", str(out),
+                 "--no-progress", *flags]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_frames_command_names_a_like_data_set_without_episodes(tiny, tmp_path, capsys):
+    empty = tmp_path / "noeps"
+    empty.mkdir()
+    manifest = json.loads((tiny["data"] / "manifest.json").read_text())
+    (empty / "manifest.json").write_text(json.dumps({**manifest, "episodes": []}))
+    out = tmp_path / "frames"
+    assert main(["train-baseline", "frames", "--like", str(empty), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"--like {empty}: the data set has no episodes" in err and "--episodes must" not in err
+    assert not out.exists()
+
+
 def test_frames_come_with_the_generators_own_planes(tiny):
     mine = render_with_frames(tiny["opts"], 1, (16, 16))
     theirs = render_episode(tiny["opts"], 1)

@@ -76,3 +76,21 @@ def test_cli_errors_exit_2(frames_dataset, tmp_path, capsys):
     assert main(["train-baseline", "tancik2018", "--data", str(frames_dataset), "--out",
                  str(tmp_path / "r"), "--input-size", "20"]) == 2
     assert "multiples of 16" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flags, needle", [
+    (["--dropout", "2"], "train-baseline he2022: --dropout: Input should be less than 1"),
+    (["--lr", "-1"], "train-baseline he2022: --lr: Input should be greater than 0"),
+    (["--val-fraction", "2"], "--val-fraction: Input should be less than 1"),
+    (["--weight-decay", "-1"], "--weight-decay: Input should be greater than or equal to 0"),
+    (["--seed", "-1"], "--seed must be >= 0, got -1"),
+])
+def test_cli_bad_options_are_one_line_naming_the_flag(frames_dataset, tmp_path, capsys, flags,
+                                                       needle):
+    run = tmp_path / "r"
+    assert main(["train-baseline", "he2022", "--data", str(frames_dataset), "--out", str(run),
+                 *flags]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and len(err.strip().splitlines()) == 1, err
+    assert "pydantic.dev" not in err and "Traceback" not in err
+    assert not run.exists()

@@ -125,6 +125,10 @@ def test_not_a_dataset(tmp_path, tiny):
     (tmp_path / "manifest.json").write_text(json.dumps({"format": "x"}))
     with pytest.raises(DatasetError, match="not a PathFinder NLOS data set"):
         read_manifest(tmp_path)
+    (tmp_path / "manifest.json").write_bytes(b"\xff\xfe\x81 binary")
+    with pytest.raises(DatasetError, match="manifest.json: unreadable manifest "
+                                           r"\(not a UTF-8 text file\)"):
+        read_manifest(tmp_path)
 
 
 def test_episode_split_is_disjoint_and_deterministic():

@@ -102,6 +102,48 @@ def test_cli_reports_user_errors_without_traceback(tmp_path, small_dataset, caps
     assert "bad.toml: field 'epochs'" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("flags, needle", [
+    (["--threads", "-1"], "--threads must be at least 1, got -1"),
+    (["--threads", "0"], "--threads must be at least 1"),
+    (["--device", "foo"], "device must be one of auto, cpu, cuda or cuda:N, got 'foo'"),
+    (["--seed", "-1"], "field 'seed': Input should be greater than or equal to 0"),
+])
+def test_cli_bad_options_exit_2_and_create_nothing(tmp_path, small_dataset, capsys, flags,
+                                                    needle):
+    run = tmp_path / "r"
+    assert main(["train", "--data", str(small_dataset), "--out", str(run), *flags]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not run.exists()
+
+
+def test_data_errors_leave_no_run_directory(tmp_path, small_dataset, capsys):
+    run = tmp_path / "r"
+    assert main(["train", "--data", str(tmp_path / "none"), "--out", str(run)]) == 2
+    assert "no manifest.json" in capsys.readouterr().err
+    binary = tmp_path / "binary"
+    binary.mkdir()
+    (binary / "manifest.json").write_bytes(b"\xff\xfe\x81 binary")
+    assert main(["train", "--data", str(binary), "--out", str(run)]) == 2
+    assert "not a UTF-8 text file" in capsys.readouterr().err
+    # A damaged episode: found while the data set is read, still before the run directory.
+    victim = min(small_dataset.glob("episodes/*.h5"))
+    victim.write_bytes(victim.read_bytes()[:-10] + b"0123456789")
+    assert main(["train", "--data", str(small_dataset), "--out", str(run)]) == 2
+    assert "checksum mismatch" in capsys.readouterr().err
+    assert not run.exists()
+    # an --out that is a file is named, and left as it was
+    afile = tmp_path / "afile"
+    afile.write_text("mine")
+    assert main(["train", "--data", str(tmp_path / "none"), "--out", str(afile)]) == 2
+    assert main(["train", "--data", str(binary), "--out", str(afile)]) == 2
+    capsys.readouterr()
+    assert main(["train", "--data", str(small_dataset), "--out", str(afile),
+                 "--no-verify"]) == 2
+    assert f"--out {afile}: exists and is not a directory" in capsys.readouterr().err
+    assert afile.read_text() == "mine"
+
+
 def test_cli_trains_and_writes_run_files(tmp_path, small_dataset, capsys):
     run = tmp_path / "run"
     assert main(["train", "--data", str(small_dataset), "--out", str(run), "--preset", "tiny",
