@@ -262,6 +262,10 @@ def fly(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
 
     config = build_config(args)
     ckpt = checkpoint_path(args)
+    if ckpt is not None:
+        from perception.nlos.checkpoint import load_model
+
+        load_model(ckpt)  # a foreign or damaged checkpoint is refused before any vehicle starts
     mission = load_mission(args.mission)
     live = args.camera != "sim"
     if live and args.camera != "realsense" and config.camera.layout == "mono":

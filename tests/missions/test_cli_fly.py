@@ -125,6 +125,23 @@ def test_an_output_that_is_a_file_is_refused_before_anything_starts(capsys, tmp_
     assert afile.read_text() == "not a directory\n"
 
 
+def test_a_damaged_checkpoint_is_refused_before_the_vehicle_starts(capsys, tmp_path,
+                                                                   monkeypatch):
+    import missions.loop
+
+    def started(*args, **kwargs):
+        raise AssertionError("the vehicle started before the checkpoint was read")
+
+    monkeypatch.setattr(missions.loop.BuiltinSitl, "start", started)
+    bad = tmp_path / "bad.safetensors"
+    data = bytearray(DEFAULT_CHECKPOINT.read_bytes())
+    data[-1000:] = bytes(1000)  # weights zeroed at the end: the digest fails
+    bad.write_bytes(bytes(data))
+    assert main(["fly", "--checkpoint", str(bad), "--out", str(tmp_path / "o"),
+                 "--quiet"]) == 2
+    assert f"{bad}: checksum mismatch: the weights are corrupted" in capsys.readouterr().err
+
+
 def test_a_bad_sitl_option_is_one_line_naming_it(capsys, tmp_path):
     assert main(["fly", "--instance", "-1", "--out", str(tmp_path / "o"), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
