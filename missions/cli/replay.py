@@ -252,8 +252,9 @@ def replay(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
                        "nlos_network": "absent" if ckpt is None else "loaded",
                        "recorded": {k: (recorded.get("options") or {}).get(k)
                                     for k in ("scenario", "seed", "mission")}}
+        recorder = RecorderSet(recorders)
         loop = ClosedLoop(ReplayClock(source), source, pipeline, ReplayPilot(source),
-                          RecorderSet(recorders),
+                          recorder,
                           # every recorded step, none dropped or decimated: a replay is
                           # never behind, it only runs as fast as perception does
                           LoopOptions(ground_s=0.0, vision_odometry=False, decimate=False,
@@ -262,6 +263,9 @@ def replay(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
         summary = loop.run()
         summary["replay"] = {"file": str(args.file), "steps": source.steps,
                              "recorded_planner": recorded.get("planner")}
+        if recorder.failed:  # the replay went on without them: its outputs are incomplete
+            summary["recorders_failed"] = [f"{type(r).__name__}: {err}"
+                                           for r, err in recorder.failed]
         # report.json again: the loop's summary has the replay's keys only now
         from missions.report import write_report_json
 
@@ -284,4 +288,11 @@ def run(args: argparse.Namespace) -> int:
               f"{summary['duration_s']:.1f} s: RMSE {summary['rmse_x_mm']} mm (room centre "
               f"{summary['centre_rmse_x_mm']} mm); report in "
               f"{Path(args.out) / 'report.json'}")
-    return 130 if summary.get("interrupted") else 0
+    if summary.get("interrupted"):
+        return 130
+    failed = summary.get("recorders_failed")
+    if failed:
+        print(f"pathfinder replay: error: the outputs in {args.out} are incomplete: "
+              f"{'; '.join(failed)}", file=sys.stderr)
+        return 1
+    return 0

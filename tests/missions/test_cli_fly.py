@@ -71,10 +71,10 @@ def flags(files, instance, out):
 
 # ============================================================================ refusals
 def test_a_vehicle_that_may_be_real_is_refused(capsys, files):
-    rc = main(["fly", "--connect", "udpin://0.0.0.0:14599", "--checkpoint", files["checkpoint"]])
+    rc = main(["fly", "--connect", "udpin://127.0.0.1:14599", "--checkpoint", files["checkpoint"]])
     assert rc == 2
     err = capsys.readouterr().err
-    assert "refusing to fly the vehicle at udpin://0.0.0.0:14599" in err and "--real" in err
+    assert "refusing to fly the vehicle at udpin://127.0.0.1:14599" in err and "--real" in err
     assert "Traceback" not in err
 
 
@@ -172,7 +172,7 @@ def test_a_real_vehicle_failing_preflight_checks_is_not_flown(capsys, files):
     instance = free_instance()
     sitl = SitlVehicle(SitlOptions(speed=2.0, instance=instance)).start()
     try:
-        common = ["fly", "--connect", f"udpin://0.0.0.0:{14540 + instance}", "--real",
+        common = ["fly", "--connect", f"udpin://127.0.0.1:{14540 + instance}", "--real",
                   "--scenario", files["scenario"], "--checkpoint", files["checkpoint"],
                   "--out", str(files["dir"] / "real"), "--config", files["preflight"]]
         # a mission without a geofence

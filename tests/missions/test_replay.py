@@ -402,3 +402,18 @@ def test_replay_options_errors_name_the_file_or_the_option(live, tmp_path, capsy
         err = capsys.readouterr().err
         assert f"--out {where}: " in err and "not a directory" in err
     assert afile.read_text() == "keep"
+
+
+def test_a_replay_whose_recorder_failed_does_not_exit_0(capsys, tmp_path, monkeypatch):
+    # (what replay() returns when a recorder failed on the way: the loop dropped it)
+    import missions.cli.replay as replay_cli
+
+    summary = {"estimation_steps": 4, "duration_s": 2.0, "rmse_x_mm": 800.0,
+               "centre_rmse_x_mm": 900.0,
+               "recorders_failed": ["McapRecorder: [Errno 28] No space left on device"]}
+    monkeypatch.setattr(replay_cli, "replay", lambda args, status=None: dict(summary))
+    recording = tmp_path / "flight.mcap"
+    recording.write_bytes(b"")
+    assert main(["replay", str(recording), "--out", str(tmp_path / "o"), "--quiet"]) == 1
+    assert f"the outputs in {tmp_path / 'o'} are incomplete: McapRecorder: [Errno 28]" in \
+        capsys.readouterr().err
