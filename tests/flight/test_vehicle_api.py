@@ -124,14 +124,24 @@ def _types_within(v, seconds: float) -> set[str]:
     return {q.get().get_type() for _ in range(q.qsize())}
 
 
+def _settled_types(v, done, deadline_s: float = 15.0) -> set[str]:
+    """The message types of the first 0.5 s window for which ``done(types)`` holds (the
+    vehicle takes interval requests when it gets to them: on a loaded host, later), or of
+    the last window at the deadline."""
+    end = time.monotonic() + deadline_s
+    got = _types_within(v, 0.5)
+    while not done(got) and time.monotonic() < end:
+        got = _types_within(v, 0.5)
+    return got
+
+
 def test_the_client_switches_off_the_streams_it_does_not_read(instance):
     quiet = {"ATTITUDE", "GLOBAL_POSITION_INT", "ODOMETRY"}
     with SitlProcess({"speed": 4.0, "instance": instance}):
         v = connect_vehicle(api_url(instance), "pymavlink", timeout=15.0, options=NO_IMU)
         try:
             v.wait_ready(30.0)
-            time.sleep(0.3)  # messages sent before the vehicle took the requests
-            got = _types_within(v, 0.5)
+            got = _settled_types(v, lambda types: not types & quiet)
         finally:
             v.close()
         assert "LOCAL_POSITION_NED" in got and "ATTITUDE_QUATERNION" in got
@@ -144,7 +154,7 @@ def test_the_client_switches_off_the_streams_it_does_not_read(instance):
             v.set_message_interval(mavlink2.MAVLINK_MSG_ID_ATTITUDE, 50.0)
             v.set_message_interval(mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 50.0)
             v.set_message_interval(mavlink2.MAVLINK_MSG_ID_ODOMETRY, 30.0)
-            got = _types_within(v, 0.5)
+            got = _settled_types(v, lambda types: quiet <= types)
         finally:
             v.close()
         assert quiet <= got
