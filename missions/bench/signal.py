@@ -27,9 +27,8 @@ the walls' world-fixed cells (missions/signal_budget.py), cross-validated by epi
 
 against the training folds' mean position (``mean_rmse_m``). The first against the mean is
 what the walls' cells tell a learned linear reader at best; the second against the first is
-what comparing a view with the wall's earlier views loses (their texture resampled from
-other viewpoints, and the person's average in the background); the third against the second
-is what sensor noise and pose errors cost. The same for the person's floor velocity
+what comparing a view with the wall's earlier views loses (rather than with the empty room
+at the same pose); the third against the second is what sensor noise and pose errors cost. The same for the person's floor velocity
 (``*_velocity_rmse_m_s``, against the mean and against standing still, ``zero_velocity``), from
 each step's cells and their change since the step before (what DPP-T's difference images
 hold). A probe wants ~100 episodes (~10 minutes).
