@@ -676,16 +676,10 @@ def _check_out(out: Path) -> None:
     """Refuse an output that is not a data set directory to be: a file, a path under a file,
     or a non-empty directory without a manifest. (An interrupted run always has its
     manifest: ``DatasetWriter`` writes it before the first episode.)"""
+    from missions.outputs import check_out_dir
     from perception.nlos.data import MANIFEST
 
-    if out.exists() and not out.is_dir():
-        raise DatasetGenerationError(f"--out {out}: exists and is not a directory")
-    parent = out.absolute()
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not parent.is_dir():
-        raise DatasetGenerationError(f"--out {out}: cannot be created, {parent} is not a "
-                                     "directory")
+    check_out_dir(out, error=DatasetGenerationError)
     if out.is_dir() and not (out / MANIFEST).is_file() and any(out.iterdir()):
         raise DatasetGenerationError(
             f"--out {out}: is not empty and holds no data set (no {MANIFEST}); give a new or "

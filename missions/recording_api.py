@@ -109,6 +109,10 @@ class RecorderSet:
         self.recorders: list[Recorder] = list(recorders)
         self.failed: list[tuple[Recorder, BaseException]] = []
 
+    def failures(self) -> list[str]:
+        """``NAME: error`` per recorder dropped during the run (its outputs are incomplete)."""
+        return [f"{type(r).__name__}: {err}" for r, err in self.failed]
+
     def _call(self, name: str, *args: Any) -> None:
         for r in list(self.recorders):
             try:

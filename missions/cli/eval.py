@@ -64,8 +64,8 @@ def parse_resolution(text: str) -> tuple[int, int] | None:
 def options_from(args: argparse.Namespace):
     """``EvalOptions`` from the command line (errors name the flag). Weights the user named
     must exist; only the default ``--baseline-dir`` may lack some (those rows say so)."""
-    from missions.cli.fly import check_out_dir
     from missions.evaluate.runner import EvalError, EvalOptions
+    from missions.outputs import check_out_dir
     from perception.baselines.options import LEARNED
 
     baselines = {}

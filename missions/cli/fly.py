@@ -38,11 +38,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 from pathlib import Path
 from typing import Any
 
+from missions.outputs import check_out_dir
 from perception.nlos.checkpoints import DEFAULT_CHECKPOINT  # the default of --checkpoint
 
 #: The default mission.
@@ -175,24 +175,6 @@ def build_config(args: argparse.Namespace) -> Any:
     return validate(_merge(data, flags), model, source)
 
 
-def check_out_dir(path: str | Path, option: str = "--out") -> None:
-    """Refuse an output directory that cannot be written, before any work starts: it must be
-    a writable directory, or not exist yet under a writable one (it is made later)."""
-    from missions.errors import MissionsError
-
-    p = Path(path)
-    if p.exists() and not p.is_dir():
-        raise MissionsError(f"{option} {p}: exists and is not a directory; give a directory "
-                            "(it is created if missing)")
-    parent = p.absolute()
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not parent.is_dir():
-        raise MissionsError(f"{option} {p}: cannot be created, {parent} is not a directory")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise MissionsError(f"{option} {p}: {parent} is not writable")
-
-
 def check_args(args: argparse.Namespace) -> None:
     """Refuse what cannot or must not fly, before anything starts."""
     from missions.errors import MissionsError
@@ -262,10 +244,15 @@ def fly(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
 
     config = build_config(args)
     ckpt = checkpoint_path(args)
-    if ckpt is not None:
-        from perception.nlos.checkpoint import load_model
+    estimator: Any
+    if ckpt is None:
+        estimator = NoNetwork()
+    else:
+        from perception.nlos.infer import NlosEstimator
 
-        load_model(ckpt)  # a foreign or damaged checkpoint is refused before any vehicle starts
+        # read before any vehicle starts: a foreign or damaged checkpoint is refused on the
+        # ground
+        estimator = NlosEstimator(str(ckpt), config.pipeline.nlos.infer)
     mission = load_mission(args.mission)
     live = args.camera != "sim"
     if live and args.camera != "realsense" and config.camera.layout == "mono":
@@ -323,12 +310,6 @@ def fly(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
             source = SimSource(scenario, vehicle, config.source,
                                preload_transport=config.planner.kind == "active")
             floor = FloorPlan.from_scene(source.sim_rig.scene)
-        if ckpt is None:
-            estimator: Any = NoNetwork()
-        else:
-            from perception.nlos.infer import NlosEstimator
-
-            estimator = NlosEstimator(str(ckpt), config.pipeline.nlos.infer)
         recorder = RecorderSet(make_recorders(out_dir, config, floor))
         run_options = {"scenario": None if scenario is None else scenario.name,
                        "seed": None if scenario is None else scenario.seed,
@@ -340,8 +321,7 @@ def fly(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
         summary = run_flight(vehicle, source, mission, estimator, config, recorder, status,
                              run_options)
         if recorder.failed:  # the flight went on without them: its outputs are incomplete
-            summary["recorders_failed"] = [f"{type(r).__name__}: {err}"
-                                           for r, err in recorder.failed]
+            summary["recorders_failed"] = recorder.failures()
         return summary
     finally:
         if vehicle is not None:
@@ -378,12 +358,18 @@ def run(args: argparse.Namespace) -> int:
               + ("" if (summary.get("run") or {}).get("nlos_network") != "absent" else
                  " (no NLOS network: no person estimate)")
               + report_where(summary, Path(args.out)))
+    return exit_code(summary, f"pathfinder fly: error: the flight landed, but its recording "
+                              f"in {args.out} is incomplete")
+
+
+def exit_code(summary: dict[str, Any], incomplete: str) -> int:
+    """A run's exit status: 130 after Ctrl-C; 1 when a recorder failed on the way (saying
+    ``incomplete`` and which); else 0."""
     if summary.get("interrupted"):
         return 130
     failed = summary.get("recorders_failed")
     if failed:
-        print(f"pathfinder fly: error: the flight landed, but its recording in {args.out} is "
-              f"incomplete: {'; '.join(failed)}", file=sys.stderr)
+        print(f"{incomplete}: {'; '.join(failed)}", file=sys.stderr)
         return 1
     return 0
 

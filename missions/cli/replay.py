@@ -200,8 +200,8 @@ def checkpoint_path(args: argparse.Namespace, recorded: dict[str, Any]) -> Path 
 def replay(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
     """Replay one file as the flags say; returns the summary (report.json)."""
     from missions.cli.fly import DEFAULT_CHECKPOINT
-    from missions.errors import MissionsError
     from missions.loop import ClosedLoop, LoopOptions, NoNetwork
+    from missions.outputs import check_out_dir
     from missions.recording import McapRecorder, RecordingOptions
     from missions.recording_api import RecorderSet
     from missions.report import FloorPlan, ReportRecorder
@@ -209,13 +209,7 @@ def replay(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
     from perception.pipeline import PerceptionPipeline
 
     out_dir = Path(args.out)
-    for p in (out_dir, *out_dir.parents):
-        if p.exists():
-            if not p.is_dir():
-                # before any work: the report could not be written at the end
-                what = "exists and is" if p == out_dir else f"{p} is"
-                raise MissionsError(f"--out {out_dir}: {what} not a directory")
-            break
+    check_out_dir(out_dir)  # before any work: the report could not be written at the end
     options = replay_options(args)
     source = ReplaySource(args.file, options)
     try:
@@ -264,8 +258,7 @@ def replay(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
         summary["replay"] = {"file": str(args.file), "steps": source.steps,
                              "recorded_planner": recorded.get("planner")}
         if recorder.failed:  # the replay went on without them: its outputs are incomplete
-            summary["recorders_failed"] = [f"{type(r).__name__}: {err}"
-                                           for r, err in recorder.failed]
+            summary["recorders_failed"] = recorder.failures()
         # report.json again: the loop's summary has the replay's keys only now
         from missions.report import write_report_json
 
@@ -277,7 +270,7 @@ def replay(args: argparse.Namespace, status: Any = None) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     """``pathfinder replay``."""
-    from missions.cli.fly import json_figures
+    from missions.cli.fly import exit_code, json_figures
 
     status = None if (args.quiet or args.json) else sys.stderr
     summary = replay(args, status)
@@ -288,11 +281,5 @@ def run(args: argparse.Namespace) -> int:
               f"{summary['duration_s']:.1f} s: RMSE {summary['rmse_x_mm']} mm (room centre "
               f"{summary['centre_rmse_x_mm']} mm); report in "
               f"{Path(args.out) / 'report.json'}")
-    if summary.get("interrupted"):
-        return 130
-    failed = summary.get("recorders_failed")
-    if failed:
-        print(f"pathfinder replay: error: the outputs in {args.out} are incomplete: "
-              f"{'; '.join(failed)}", file=sys.stderr)
-        return 1
-    return 0
+    return exit_code(summary, f"pathfinder replay: error: the outputs in {args.out} are "
+                              "incomplete")
