@@ -804,13 +804,13 @@ class BuiltinSitl:
     def start(self, timeout_s: float = 60.0) -> BuiltinSitl:
         """Start the vehicle and wait (wall seconds) until its links are open."""
         from flight.sitl.options import SitlOptions
+        from perception.config import field_errors
 
         try:
             SitlOptions(speed=self.speed, instance=self.instance)
         except pydantic.ValidationError as err:
             flags = {"speed": "--speed", "instance": "--instance"}
-            why = "; ".join(f"{flags.get(str(e['loc'][0]), e['loc'][0])}: {e['msg']}"
-                            for e in err.errors())
+            why = field_errors(err, lambda loc: flags.get(str(loc[0]), str(loc[0])))
             raise MissionsError(f"built-in SITL: {why}") from None
         self._err = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115 - closed in stop()
         cmd = [sys.executable, "-m", "missions.cli.main", "sitl", "--speed", repr(self.speed),

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -64,6 +65,12 @@ def validate(data: dict[str, Any], model: type[Model], source: str) -> Model:
             field = ".".join(str(p) for p in e["loc"]) or "(top level)"
             lines.append(f"{source}: field '{field}': {e['msg']}")
         raise ConfigError("\n".join(lines)) from None
+
+
+def field_errors(err: pydantic.ValidationError, name: Callable[[tuple[Any, ...]], str]) -> str:
+    """One line for a validation error: ``NAME: message`` per failing field, ``name`` turning
+    the field's location into what the user typed (a command-line flag, say)."""
+    return "; ".join(f"{name(tuple(e['loc']))}: {e['msg']}" for e in err.errors())
 
 
 def load_config(path: str | Path, model: type[Model]) -> Model:

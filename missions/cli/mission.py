@@ -206,12 +206,12 @@ class SitlProcess:
 
         from flight.errors import FlightError
         from flight.sitl import SitlOptions
+        from perception.config import field_errors
 
         try:
             SitlOptions(**self.options)  # validate here, where the error can be reported
         except pydantic.ValidationError as err:
-            raise FlightError("; ".join(
-                f"{self._name(e['loc'])}: {e['msg']}" for e in err.errors())) from None
+            raise FlightError(field_errors(err, self._name)) from None
         self._proc = subprocess.Popen(
             [sys.executable, "-c", _SITL_CHILD, json.dumps(self.options)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -76,6 +76,7 @@ def run_train(args: argparse.Namespace) -> int:
     from missions.errors import MissionsError
     from perception.baselines.options import BaselineNetOptions, BaselineTrainOptions
     from perception.baselines.train import train_baseline
+    from perception.config import field_errors
 
     for flag in ("epochs", "batch_size", "seq_len", "max_episodes", "input_size", "width",
                  "hidden", "threads"):
@@ -102,9 +103,8 @@ def run_train(args: argparse.Namespace) -> int:
                                      progress=not args.no_progress and not args.json,
                                      model=model, **kw)
     except pydantic.ValidationError as err:  # one line naming each option
-        raise MissionsError(f"train-baseline {args.baseline}: " + "; ".join(
-            f"--{str(e['loc'][0]).replace('_', '-')}: {e['msg']}"
-            for e in err.errors())) from None
+        raise MissionsError(f"train-baseline {args.baseline}: " + field_errors(
+            err, lambda loc: "--" + str(loc[0]).replace("_", "-"))) from None
     result = train_baseline(topts)
     if args.json:
         print(json.dumps(result, indent=1))

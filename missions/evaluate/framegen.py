@@ -110,6 +110,7 @@ def options_like(root: str | Path, **overrides: Any) -> Any:
 
     from missions.dataset import GenerateOptions
     from missions.evaluate.rigs import generate_options
+    from perception.config import field_errors
     from perception.nlos.data import read_manifest
 
     opts = generate_options(read_manifest(root).get("config") or {})
@@ -118,9 +119,8 @@ def options_like(root: str | Path, **overrides: Any) -> Any:
         return GenerateOptions.model_validate({**opts.model_dump(), **update})
     except pydantic.ValidationError as err:
         # The --like options validated (above): an error is in an override, named by its flag.
-        raise FrameDataError("; ".join(
-            f"--{'.'.join(str(p) for p in e['loc']).replace('_', '-')}: {e['msg']}"
-            for e in err.errors())) from None
+        raise FrameDataError(field_errors(
+            err, lambda loc: "--" + ".".join(map(str, loc)).replace("_", "-"))) from None
 
 
 def generate_with_frames(opts: Any, episodes: int, out: str | Path, size: tuple[int, int] = (64, 64),
